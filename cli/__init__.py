@@ -1,0 +1,1 @@
+"""The ``dwmp`` command line: parsing, wiring and printing only."""

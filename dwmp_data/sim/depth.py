@@ -1,0 +1,100 @@
+"""The head depth camera: one ray per pixel with ``mj_multiRay`` (no GL needed), plus a noise model.
+
+Depth is z-depth in metres (distance along the optical axis, as a real D435 reports), clipped to
+``far``; rays that hit nothing read ``far``. Only geom group 0 (floor + obstacles) is visible,
+so the robot never sees itself. Noise mimics a stereo sensor: Gaussian noise growing with z²,
+dropout holes (single pixels and small blobs, read as 0 = invalid) and an optional one-frame
+latency. The camera renders at ``rate_hz`` and the frame is held between updates.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dwmp_data.sim.robot import WORLD_GROUP
+from dwmp_data.spec import CONTROL_HZ, DEPTH_FAR, DEPTH_SHAPE
+
+
+@dataclass(frozen=True)
+class DepthNoise:
+    enabled: bool = True
+    sigma: float = 0.005  # m, at 1 m; scales with z^2 like stereo depth
+    pixel_dropout: float = 0.01
+    holes_per_frame: float = 1.0  # Poisson mean of small rectangular holes
+    max_hole: int = 6  # px
+    latency_frames: int = 0  # 0 or 1: the policy sees the previous camera frame
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    height: int = DEPTH_SHAPE[0]
+    width: int = DEPTH_SHAPE[1]
+    fov_deg: float = 90.0  # horizontal and vertical (square pixels)
+    far: float = DEPTH_FAR
+    rate_hz: float = 10.0
+    noise: DepthNoise = DepthNoise()
+
+    def __post_init__(self):
+        if self.height < 4 or self.width < 4:
+            raise ValueError(f"depth image must be at least 4x4, got {self.height}x{self.width}")
+        if not 10.0 <= self.fov_deg < 170.0:
+            raise ValueError(f"fov_deg must be in [10, 170), got {self.fov_deg}")
+        if CONTROL_HZ % self.rate_hz:
+            raise ValueError(f"depth rate {self.rate_hz} Hz must divide the {CONTROL_HZ} Hz control rate")
+
+    @property
+    def every(self) -> int:
+        """Control steps between camera frames."""
+        return int(CONTROL_HZ // self.rate_hz)
+
+
+class DepthCamera:
+    """Ray-cast depth from the model's camera ``cam_id``."""
+
+    def __init__(self, m: mujoco.MjModel, cam_id: int, cfg: DepthConfig):
+        self.m, self.cam_id, self.cfg = m, cam_id, cfg
+        f = 1.0 / math.tan(math.radians(cfg.fov_deg) / 2)
+        u = (np.arange(cfg.width) + 0.5) / cfg.width * 2 - 1
+        v = (np.arange(cfg.height) + 0.5) / cfg.height * 2 - 1
+        uu, vv = np.meshgrid(u / f, -v / f)  # row 0 is the top of the image
+        # Camera-frame directions with unit z-component: mj_multiRay returns distances in units
+        # of |vec|... along these, which is exactly z-depth.
+        self._dirs_cam = np.stack([uu, vv, -np.ones_like(uu)], -1).reshape(-1, 3)
+        self._vec = np.empty(self._dirs_cam.size)
+        self._dist = np.empty(len(self._dirs_cam))
+        self._geom = np.empty(len(self._dirs_cam), dtype=np.int32)
+        self._groups = np.zeros(6, dtype=np.uint8)
+        self._groups[WORLD_GROUP] = 1
+        self._cutoff = cfg.far * float(np.linalg.norm(self._dirs_cam, axis=1).max())
+
+    def render(self, d: mujoco.MjData) -> np.ndarray:
+        """Clean z-depth (H, W) float32 in metres."""
+        xmat = d.cam_xmat[self.cam_id].reshape(3, 3)
+        np.matmul(self._dirs_cam, xmat.T, out=self._vec.reshape(-1, 3))
+        mujoco.mj_multiRay(self.m, d, d.cam_xpos[self.cam_id], self._vec, self._groups, 1, -1,
+                           self._geom, self._dist, None, len(self._dist), self._cutoff)  # fmt: skip
+        depth = np.where(self._geom >= 0, self._dist, self.cfg.far)
+        return np.minimum(depth, self.cfg.far).astype(np.float32).reshape(self.cfg.height, self.cfg.width)
+
+    def pixel_rays(self) -> np.ndarray:
+        """(H*W, 3) camera-frame directions with z = -1, for back-projecting depth to points."""
+        return self._dirs_cam.copy()
+
+
+def apply_noise(depth: np.ndarray, noise: DepthNoise, far: float, rng: np.random.Generator) -> np.ndarray:
+    """Sensor noise on a clean frame: Gaussian ~ z², pixel dropout and hole blobs (0 = invalid)."""
+    if not noise.enabled:
+        return depth
+    out = depth + rng.standard_normal(depth.shape).astype(np.float32) * (noise.sigma * depth * depth)
+    out = np.clip(out, 0.0, far)
+    out[rng.random(depth.shape) < noise.pixel_dropout] = 0.0
+    h, w = depth.shape
+    for _ in range(rng.poisson(noise.holes_per_frame)):
+        hh, ww = rng.integers(1, noise.max_hole + 1, size=2)
+        r, c = rng.integers(0, h), rng.integers(0, w)
+        out[r : r + hh, c : c + ww] = 0.0
+    return out.astype(np.float32)

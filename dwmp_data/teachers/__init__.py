@@ -1,0 +1,1 @@
+"""Low-level walking (the pretrained holosoma policy) and the privileged obstacle teacher."""

@@ -1,0 +1,171 @@
+"""The pretrained G1 29-dof walking policy (holosoma, ONNX), run exactly per DESIGN.md §3.
+
+Its observation is 100 floats, terms in alphabetical order of their names (the layout below);
+it outputs 29 raw actions and the joint targets are ``default + 0.25 * action``. Postures shift
+the default pose *consistently*: the same offset enters the joint-position observation and the
+targets, and a hidden pelvis lean rotates the observed gravity so the policy believes it is
+upright. Offsets ramp in at a bounded rate so the gait survives the change.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dwmp_data import assets
+from dwmp_data.spec import CONTROL_HZ, DEFAULT_JOINT_POS, JOINT_NAMES, NUM_JOINTS, STATE, Block, Layout
+
+ACTION_SCALE = 0.25
+GAIT_HZ = 1.0
+STAND_EPS = 0.01
+
+#: The walking policy's own input layout (not dwmp's wire format), alphabetical by term.
+LOCO_OBS = Layout(
+    "loco_obs",
+    (
+        Block("actions", JOINT_NAMES, "1", "previous raw policy output, clipped to +-100"),
+        Block("base_ang_vel", ("x", "y", "z"), "rad/s*0.25", "pelvis-frame angular velocity x 0.25"),
+        Block("command_ang_vel", ("yaw",), "rad/s", "yaw-rate command"),
+        Block("command_lin_vel", ("x", "y"), "m/s", "planar velocity command"),
+        Block("cos_phase", ("left", "right"), "1", "cos of the gait clock"),
+        Block("dof_pos", JOINT_NAMES, "rad", "joint angles minus the (posture) default"),
+        Block("dof_vel", JOINT_NAMES, "rad/s*0.05", "joint velocities x 0.05"),
+        Block("projected_gravity", ("x", "y", "z"), "1", "gravity in the pelvis frame"),
+        Block("sin_phase", ("left", "right"), "1", "sin of the gait clock"),
+    ),
+)
+assert LOCO_OBS.size == 100
+assert [b.name for b in LOCO_OBS.blocks] == sorted(b.name for b in LOCO_OBS.blocks)
+
+
+@dataclass(frozen=True)
+class Posture:
+    """A consistent shift of the walking policy's nominal pose, plus a hidden pelvis lean (rad)."""
+
+    name: str
+    joint_offset: tuple[float, ...] = (0.0,) * NUM_JOINTS
+    lean: float = 0.0
+
+    @property
+    def offset(self) -> np.ndarray:
+        return np.asarray(self.joint_offset, dtype=float)
+
+
+def _offsets(**named: float) -> tuple[float, ...]:
+    out = np.zeros(NUM_JOINTS)
+    for k, v in named.items():
+        out[JOINT_NAMES.index(k)] = v
+    return tuple(float(x) for x in out)
+
+
+def crouch(dk: float, lean: float, waist_pitch: float = 0.5, name: str = "crouch") -> Posture:
+    """Knee flexion +dk with hip and ankle pitch -dk/2 (feet stay flat), extra hip flexion ``lean``."""
+    legs = {}
+    for side in ("left", "right"):
+        legs[f"{side}_knee_joint"] = dk
+        legs[f"{side}_hip_pitch_joint"] = -dk / 2 - lean
+        legs[f"{side}_ankle_pitch_joint"] = -dk / 2
+    return Posture(name, _offsets(waist_pitch_joint=waist_pitch, **legs), lean)
+
+
+def _tuck() -> dict[str, float]:
+    """Arms tucked: shoulder pitch 0, shoulder roll 0.1 inward, elbow 1.5 (absolute)."""
+    absolute = {
+        "left_shoulder_pitch_joint": 0.0, "right_shoulder_pitch_joint": 0.0,
+        "left_shoulder_roll_joint": -0.1, "right_shoulder_roll_joint": 0.1,
+        "left_elbow_joint": 1.5, "right_elbow_joint": 1.5,
+    }  # fmt: skip
+    return {k: v - DEFAULT_JOINT_POS[JOINT_NAMES.index(k)] for k, v in absolute.items()}
+
+
+UPRIGHT = Posture("upright")
+CROUCH = crouch(0.6, 0.1)
+DEEP_CROUCH = crouch(0.95, 0.15, name="deep_crouch")
+TUCKED = Posture("tucked", _offsets(**_tuck()))
+POSTURES = {p.name: p for p in (UPRIGHT, CROUCH, DEEP_CROUCH, TUCKED)}
+
+
+def rot_y(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+class WalkingController:
+    """Velocity command + posture in, 29 joint targets out, with the policy's gait clock."""
+
+    def __init__(self, policy: str = "fastsac", ramp_s: float = 2.0):
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(assets.policy_path(policy)), opts, providers=["CPUExecutionProvider"])
+        self._input = self.session.get_inputs()[0].name
+        self._ramp_steps = max(1, int(round(ramp_s * CONTROL_HZ)))
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = np.array([0.0, math.pi])
+        self.standing = True
+        self.raw_action = np.zeros(NUM_JOINTS, dtype=np.float32)
+        self.offset = np.zeros(NUM_JOINTS)
+        self.lean = 0.0
+        self.posture = UPRIGHT
+
+    def set_posture(self, posture: Posture) -> None:
+        """Switch posture; the offsets move linearly to the new pose over ``ramp_s``."""
+        if posture is self.posture:
+            return
+        self.posture = posture
+        self._step = (posture.offset - self.offset) / self._ramp_steps
+        self._lean_step = (posture.lean - self.lean) / self._ramp_steps
+
+    @property
+    def posture_settled(self) -> bool:
+        return bool(np.array_equal(self.offset, self.posture.offset) and self.lean == self.posture.lean)
+
+    def _ramp(self) -> None:
+        if self.posture_settled:
+            return
+        goal = self.posture.offset
+        nxt = self.offset + self._step
+        self.offset = np.where(np.abs(goal - self.offset) <= np.abs(self._step), goal, nxt)
+        nl = self.lean + self._lean_step
+        self.lean = self.posture.lean if abs(self.posture.lean - self.lean) <= abs(self._lean_step) else nl
+
+    def _advance_clock(self, command: np.ndarray) -> None:
+        moving = np.hypot(command[0], command[1]) >= STAND_EPS or abs(command[2]) >= STAND_EPS
+        if not moving:
+            self.phase[:] = math.pi
+        else:
+            if self.standing:
+                self.phase = np.array([0.0, math.pi])
+            self.phase = np.mod(self.phase + 2 * math.pi * GAIT_HZ / CONTROL_HZ + math.pi, 2 * math.pi) - math.pi
+        self.standing = not moving
+
+    def observation(self, state: np.ndarray, command: np.ndarray) -> np.ndarray:
+        """The policy's 100-float input from dwmp's state vector and a (vx, vy, wz) command."""
+        gravity = rot_y(self.lean) @ STATE.get(state, "gravity_b") if self.lean else STATE.get(state, "gravity_b")
+        return LOCO_OBS.pack(
+            actions=np.clip(self.raw_action, -100, 100),
+            base_ang_vel=STATE.get(state, "ang_vel_b") * 0.25,
+            command_ang_vel=command[2:3],
+            command_lin_vel=command[0:2],
+            cos_phase=np.cos(self.phase),
+            dof_pos=STATE.get(state, "joint_pos") - (DEFAULT_JOINT_POS + self.offset),
+            dof_vel=STATE.get(state, "joint_vel") * 0.05,
+            projected_gravity=gravity,
+            sin_phase=np.sin(self.phase),
+        )
+
+    def act(self, state: np.ndarray, command) -> np.ndarray:
+        """Advance the clock and the posture ramp, run the policy, return absolute joint targets."""
+        command = np.asarray(command, dtype=float)
+        assert command.shape == (3,), f"command must be (vx, vy, wz), got {command.shape}"
+        self._advance_clock(command)
+        self._ramp()
+        obs = self.observation(state, command)
+        self.raw_action = self.session.run(None, {self._input: obs[None]})[0][0]
+        return DEFAULT_JOINT_POS + self.offset + ACTION_SCALE * self.raw_action.astype(float)
