@@ -23,7 +23,7 @@ from dwmp_data.sim.scenes import Component, SceneRecord
 class PlannerConfig:
     cruise_speed: float = 0.5  # m/s desired, upright
     crouch_speed: float = 0.35
-    bar_speed: float = 0.55
+    bar_speed: float = 0.4
     sideways_speed: float = 0.3
     lateral_gain: float = 2.0  # 1/m: lateral error -> lateral direction component
     max_lateral: float = 0.8  # cap on the lateral component

@@ -1,0 +1,47 @@
+# dwmp: `make demo` and `make test` set everything up from a bare machine with Python 3.12.
+SHELL := /bin/bash
+
+# A Python >= 3.12: a working python3.12/python3.13 on PATH first, else one that pyenv has.
+PYTHON ?= $(shell for p in python3.12 python3.13 python3; do \
+	  if command -v $$p >/dev/null 2>&1 && $$p -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null; then command -v $$p; exit 0; fi; done; \
+	  root=$$(pyenv root 2>/dev/null || echo $$HOME/.pyenv); \
+	  for v in $$(ls -d $$root/versions/3.1[2-9]* 2>/dev/null | sort -V); do \
+	    if $$v/bin/python3 -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null; then echo $$v/bin/python3; exit 0; fi; done)
+
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.dwmp-installed
+# Everything stays offline from the Hugging Face Hub and keeps caches inside the repository.
+export HF_HUB_OFFLINE := 1
+export HF_HOME ?= $(CURDIR)/.cache/huggingface
+export HF_LEROBOT_HOME ?= $(CURDIR)/datasets
+export MPLBACKEND := Agg
+
+.PHONY: install assets demo test bench clean
+
+$(STAMP): pyproject.toml constraints.txt
+	@if [ -z "$(PYTHON)" ]; then echo "error: Python >= 3.12 not found (install it, or run: make PYTHON=/path/to/python3.12)"; exit 1; fi
+	@echo "using $(PYTHON) ($$($(PYTHON) --version))"
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+assets: install
+	$(BIN)/dwmp assets
+
+demo: assets
+	$(BIN)/dwmp eval --policy teacher --scenes ceil,bar,narrow,mbar,mceilbar --split seen --episodes 4 --seed 0 --json out/demo/eval_seen.json
+	$(BIN)/dwmp eval --policy teacher --scenes ceil,bar,narrow,mbar,mceilbar --split unseen --episodes 2 --seed 0 --json out/demo/eval_unseen.json
+
+test: assets
+	$(BIN)/python -m pytest -q
+
+bench: assets
+	$(BIN)/python benchmarks/sim_speed.py
+	$(BIN)/python benchmarks/teacher_eval.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache out

@@ -1,0 +1,24 @@
+"""The ``dwmp`` command: one thin module per command, wired here."""
+
+from __future__ import annotations
+
+import typer
+
+from cli.assets_cmd import assets_command
+from cli.eval_cmd import eval_command
+from cli.scene_cmd import scene_command
+
+app = typer.Typer(
+    name="dwmp",
+    help="DWMP workbench: G1 obstacle traversal in MuJoCo, teacher data, dual world models.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.command("assets")(assets_command)
+app.command("eval")(eval_command)
+app.command("scene")(scene_command)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,81 @@
+"""The privileged teacher crosses each obstacle family in its posture mode; upright fails a ceiling."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dwmp_data.rollout import run_episode, summarise
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.sim.scenes import make_scene
+from dwmp_data.teachers import planner
+from dwmp_data.teachers.exploration import LEVELS, Explorer, parse_levels
+from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
+
+FAST = EnvConfig(render_depth=False)
+
+
+@pytest.fixture(scope="module")
+def teacher(g1_assets):
+    return PrivilegedTeacher()
+
+
+def _run(teacher, family, seed=0, cfg=FAST, split="seen"):
+    modes = []
+    env = G1ObstacleEnv(cfg)
+    res = run_episode(env, teacher, make_scene(family, split, seed), seed, on_step=lambda *a: modes.append(teacher.mode))
+    return res, set(modes)
+
+
+@pytest.mark.parametrize(
+    "family,mode,clean", [("ceil", "crouch", True), ("narrow", "sideways", True), ("bar", "bar", False)]
+)
+def test_teacher_crosses_each_family_in_its_mode(teacher, family, mode, clean):
+    res, modes = _run(teacher, family)
+    assert res.outcome == "success", res
+    assert mode in modes
+    if clean:
+        assert res.contact_steps == 0
+
+
+def test_teacher_crosses_a_multi_obstacle_unseen_layout(teacher):
+    res, modes = _run(teacher, "mbar", seed=1, split="unseen")
+    assert res.outcome == "success" and {"bar", "upright"} <= modes
+
+
+def test_upright_robot_jams_under_the_ceiling(g1_assets):
+    """The posture is what makes the ceiling passable: forced upright, the head hits it."""
+    upright = PrivilegedTeacher()
+    res_modes = []
+    orig = planner.crossing_mode
+    try:
+        planner.crossing_mode = lambda c, cfg: "upright"
+        cfg = dataclasses.replace(FAST, contact_terminates=True, max_time_s=15)
+        res, _ = _run(upright, "ceil", cfg=cfg)
+        res_modes.append(res.outcome)
+    finally:
+        planner.crossing_mode = orig
+    assert res_modes[0] in ("contact", "fall", "timeout")
+
+
+def test_exploration_levels_are_drawn_per_episode_and_reproducible(g1_assets):
+    t = PrivilegedTeacher(TeacherConfig(), exploration_levels=parse_levels("all"))
+    drawn = []
+    for seed in range(12):
+        t.reset(make_scene("bar", "seen", seed), seed)
+        drawn.append(t.exploration)
+    assert len(set(drawn)) > 1
+    t.reset(make_scene("bar", "seen", 3), 3)
+    assert t.exploration == drawn[3]
+    e1, e2 = Explorer(LEVELS[3], 5), Explorer(LEVELS[3], 5)
+    cmds = [e1.command(np.zeros(3)) for _ in range(200)]
+    np.testing.assert_array_equal(cmds, [e2.command(np.zeros(3)) for _ in range(200)])
+    assert np.std(cmds) > 0.1
+    with pytest.raises(ValueError, match="exploration levels"):
+        parse_levels("7")
+
+
+def test_summary_rates(teacher):
+    res, _ = _run(teacher, "ceil", seed=1)
+    s = summarise([res, dataclasses.replace(res, outcome="fall", contact_steps=3)])["ceil"]
+    assert s["episodes"] == 2 and s["success"] == 0.5 and s["fall"] == 0.5 and s["contact"] == 0.5
