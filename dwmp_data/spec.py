@@ -113,17 +113,19 @@ class Layout:
         assert vec.shape[-1] == self.size, f"{self.name}: expected last dim {self.size}, got {vec.shape}"
         return vec[..., self.slices[name]]
 
+    @cached_property
+    def _block_names(self) -> frozenset[str]:
+        return frozenset(b.name for b in self.blocks)
+
     def pack(self, **parts: np.ndarray) -> np.ndarray:
         """Concatenate named parts in layout order into one float32 vector; every block is required."""
-        missing = [b.name for b in self.blocks if b.name not in parts]
-        extra = sorted(set(parts) - {b.name for b in self.blocks})
-        if missing or extra:
-            raise ValueError(f"{self.name}: missing blocks {missing}, unknown blocks {extra}")
-        out = np.empty(self.size, dtype=np.float32)
-        for b in self.blocks:
-            v = np.asarray(parts[b.name], dtype=np.float32).reshape(-1)
-            assert v.size == b.size, f"{self.name}.{b.name}: expected {b.size} values, got {v.size}"
-            out[self.slices[b.name]] = v
+        if parts.keys() != self._block_names:
+            missing = [b.name for b in self.blocks if b.name not in parts]
+            raise ValueError(f"{self.name}: missing blocks {missing}, unknown blocks {sorted(set(parts) - self._block_names)}")
+        out = np.concatenate([np.ravel(parts[b.name]) for b in self.blocks]).astype(np.float32, copy=False)
+        if out.size != self.size:
+            sizes = {b.name: np.size(parts[b.name]) for b in self.blocks if np.size(parts[b.name]) != b.size}
+            raise ValueError(f"{self.name}: wrong block sizes {sizes} (expected {[b.size for b in self.blocks]})")
         return out
 
 

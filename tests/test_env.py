@@ -42,7 +42,7 @@ def test_depth_matches_the_floor_plane_and_never_sees_the_robot(env):
     """With no obstacle in view every pixel is the analytic floor depth: no robot pixel anywhere."""
     scene = make_scene("ceil", "seen", 0)
     env.reset(scene)
-    env.m.geom_group[env.idx.obstacle_geoms] = 5  # hide the ceiling: floor only
+    env.camera.world.geom_group[1:] = 5  # hide the ceiling from the camera (geom 0 is the floor)
     depth = env.camera.render(env.d)
     cam_h = env.d.cam_xpos[env.idx.camera][2]
     xmat = env.d.cam_xmat[env.idx.camera].reshape(3, 3)

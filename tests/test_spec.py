@@ -19,6 +19,8 @@ def test_pack_get_roundtrip_and_errors():
         np.testing.assert_array_equal(STATE.get(vec, name), v)
     with pytest.raises(ValueError, match="missing blocks"):
         STATE.pack(joint_pos=np.zeros(29))
+    with pytest.raises(ValueError, match="wrong block sizes"):
+        STATE.pack(**dict(parts, gravity_b=np.zeros(2)))
     with pytest.raises(AssertionError):
         STATE.get(np.zeros(5), "joint_pos")
 

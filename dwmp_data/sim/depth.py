@@ -1,8 +1,8 @@
 """The head depth camera: one ray per pixel with ``mj_multiRay`` (no GL needed), plus a noise model.
 
 Depth is z-depth in metres (distance along the optical axis, as a real D435 reports), clipped to
-``far``; rays that hit nothing read ``far``. Only geom group 0 (floor + obstacles) is visible,
-so the robot never sees itself. Noise mimics a stereo sensor: Gaussian noise growing with z²,
+``far``; rays that hit nothing read ``far``. Rays are cast against a static model that holds
+only the floor and the obstacles, so the robot never sees itself. Noise mimics a stereo sensor: Gaussian noise growing with z²,
 dropout holes (single pixels and small blobs, read as 0 = invalid) and an optional one-frame
 latency. The camera renders at ``rate_hz`` and the frame is held between updates.
 """
@@ -53,16 +53,19 @@ class DepthConfig:
 
 
 class DepthCamera:
-    """Ray-cast depth from the model's camera ``cam_id``."""
+    """Ray-cast depth against the static ``world`` model (floor + obstacles, see
+    ``robot.build_world_model``) from the pose of camera ``cam_id`` in the simulation."""
 
-    def __init__(self, m: mujoco.MjModel, cam_id: int, cfg: DepthConfig):
-        self.m, self.cam_id, self.cfg = m, cam_id, cfg
+    def __init__(self, world: mujoco.MjModel, cam_id: int, cfg: DepthConfig):
+        self.world, self.cam_id, self.cfg = world, cam_id, cfg
+        self._world_data = mujoco.MjData(world)
+        mujoco.mj_forward(world, self._world_data)
         f = 1.0 / math.tan(math.radians(cfg.fov_deg) / 2)
         u = (np.arange(cfg.width) + 0.5) / cfg.width * 2 - 1
         v = (np.arange(cfg.height) + 0.5) / cfg.height * 2 - 1
         uu, vv = np.meshgrid(u / f, -v / f)  # row 0 is the top of the image
         # Camera-frame directions with unit z-component: mj_multiRay returns distances in units
-        # of |vec|... along these, which is exactly z-depth.
+        # of |vec|, so along these it returns z-depth directly.
         self._dirs_cam = np.stack([uu, vv, -np.ones_like(uu)], -1).reshape(-1, 3)
         self._vec = np.empty(self._dirs_cam.size)
         self._dist = np.empty(len(self._dirs_cam))
@@ -72,10 +75,10 @@ class DepthCamera:
         self._cutoff = cfg.far * float(np.linalg.norm(self._dirs_cam, axis=1).max())
 
     def render(self, d: mujoco.MjData) -> np.ndarray:
-        """Clean z-depth (H, W) float32 in metres."""
+        """Clean z-depth (H, W) float32 in metres, from the camera pose in simulation data ``d``."""
         xmat = d.cam_xmat[self.cam_id].reshape(3, 3)
         np.matmul(self._dirs_cam, xmat.T, out=self._vec.reshape(-1, 3))
-        mujoco.mj_multiRay(self.m, d, d.cam_xpos[self.cam_id], self._vec, self._groups, 1, -1,
+        mujoco.mj_multiRay(self.world, self._world_data, d.cam_xpos[self.cam_id], self._vec, self._groups, 1, -1,
                            self._geom, self._dist, None, len(self._dist), self._cutoff)  # fmt: skip
         depth = np.where(self._geom >= 0, self._dist, self.cfg.far)
         return np.minimum(depth, self.cfg.far).astype(np.float32).reshape(self.cfg.height, self.cfg.width)
@@ -89,9 +92,9 @@ def apply_noise(depth: np.ndarray, noise: DepthNoise, far: float, rng: np.random
     """Sensor noise on a clean frame: Gaussian ~ z², pixel dropout and hole blobs (0 = invalid)."""
     if not noise.enabled:
         return depth
-    out = depth + rng.standard_normal(depth.shape).astype(np.float32) * (noise.sigma * depth * depth)
+    out = depth + rng.standard_normal(depth.shape, dtype=np.float32) * (np.float32(noise.sigma) * depth * depth)
     out = np.clip(out, 0.0, far)
-    out[rng.random(depth.shape) < noise.pixel_dropout] = 0.0
+    out[rng.random(depth.shape, dtype=np.float32) < noise.pixel_dropout] = 0.0
     h, w = depth.shape
     for _ in range(rng.poisson(noise.holes_per_frame)):
         hh, ww = rng.integers(1, noise.max_hole + 1, size=2)

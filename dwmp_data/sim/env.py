@@ -20,7 +20,7 @@ import numpy as np
 
 from dwmp_data.sim.depth import DepthCamera, DepthConfig, apply_noise
 from dwmp_data.sim.rewards import RewardConfig, task_reward
-from dwmp_data.sim.robot import ModelIndex, build_model, reset_data
+from dwmp_data.sim.robot import ModelIndex, build_model, build_world_model, reset_data
 from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, CONTROL_HZ, DECIMATION, PRIVILEGED, STATE, TARGET
 
@@ -85,7 +85,7 @@ class G1ObstacleEnv:
         self.d = mujoco.MjData(self.m)
         self.idx = ModelIndex.of(self.m)
         reset_data(self.m, self.d, self.idx)
-        self.camera = DepthCamera(self.m, self.idx.camera, self.cfg.depth)
+        self.camera = DepthCamera(build_world_model(scene), self.idx.camera, self.cfg.depth)
         self._target_w = np.asarray(scene.target, float)
         self._prim_table = scene.primitive_table().reshape(-1)
         self._obstacle_mask = np.zeros(self.m.ngeom, bool)

@@ -60,39 +60,54 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+@dataclass(frozen=True)
+class _Gate:
+    """A component's passage geometry as plain floats (the field runs every control step)."""
+
+    gx: float
+    gy: float
+    nx: float
+    ny: float
+    half_depth: float
+    yaw: float
+    mode: str
+
+
 class DirectionField:
     def __init__(self, scene: SceneRecord, cfg: PlannerConfig = PlannerConfig()):
         self.scene, self.cfg = scene, cfg
         self.modes = [crossing_mode(c, cfg) for c in scene.components]
-        self.target = np.asarray(scene.target[:2], float)
+        self.gates = [
+            _Gate(*(float(v) for v in c.gate), math.cos(c.yaw), math.sin(c.yaw), c.half_depth, c.yaw, mode)
+            for c, mode in zip(scene.components, self.modes)
+        ]
+        self.target = (float(scene.target[0]), float(scene.target[1]))
 
     def speed_for(self, mode: str) -> float:
         c = self.cfg
         return {"crouch": c.crouch_speed, "deep_crouch": c.crouch_speed * 0.8, "bar": c.bar_speed,
                 "sideways": c.sideways_speed}.get(mode, c.cruise_speed)  # fmt: skip
 
-    def __call__(self, pos: np.ndarray) -> Guidance:
-        p = np.asarray(pos[:2], float)
-        for k, comp in enumerate(self.scene.components):
-            rel = p - comp.gate
-            s = float(comp.normal @ rel)  # along the normal, 0 at the obstacle's mid-plane
-            if s > comp.half_depth + self.cfg.exit_margin:
+    def __call__(self, pos) -> Guidance:
+        px, py = float(pos[0]), float(pos[1])
+        cfg = self.cfg
+        for k, g in enumerate(self.gates):
+            rx, ry = px - g.gx, py - g.gy
+            s = g.nx * rx + g.ny * ry  # along the normal, 0 at the obstacle's mid-plane
+            if s > g.half_depth + cfg.exit_margin:
                 continue  # this gate is behind us
-            lat = float(comp.tangent @ rel)
-            mode = self.modes[k]
-            face = -s - comp.half_depth
-            in_mode = face < self.cfg.lead
-            steer = float(np.clip(-self.cfg.lateral_gain * lat, -self.cfg.max_lateral, self.cfg.max_lateral))
-            direction = comp.normal + steer * comp.tangent
-            direction /= np.linalg.norm(direction)
-            speed = self.speed_for(mode) if in_mode else self.cfg.cruise_speed
-            heading = comp.yaw
-            if in_mode and mode == "sideways":
-                heading = _wrap(comp.yaw - math.pi / 2)  # body +y along the normal: strafe through
-            return Guidance(direction * speed, heading, mode if in_mode else "upright", mode, face, k)
-        to_target = self.target - p
-        dist = float(np.linalg.norm(to_target))
-        speed = min(self.cfg.cruise_speed, max(0.15, dist))
-        heading = math.atan2(to_target[1], to_target[0]) if dist > 0.2 else None
-        v = to_target / max(dist, 1e-6) * speed
-        return Guidance(v, heading if heading is not None else float("nan"), "upright", "upright", math.inf, -1)
+            lat = -g.ny * rx + g.nx * ry
+            face = -s - g.half_depth
+            in_mode = face < cfg.lead
+            steer = min(max(-cfg.lateral_gain * lat, -cfg.max_lateral), cfg.max_lateral)
+            dx, dy = g.nx - steer * g.ny, g.ny + steer * g.nx  # normal + steer * tangent
+            speed = (self.speed_for(g.mode) if in_mode else cfg.cruise_speed) / math.hypot(dx, dy)
+            heading = g.yaw
+            if in_mode and g.mode == "sideways":
+                heading = _wrap(g.yaw - math.pi / 2)  # body +y along the normal: strafe through
+            return Guidance(np.array([dx * speed, dy * speed]), heading, g.mode if in_mode else "upright", g.mode, face, k)
+        tx, ty = self.target[0] - px, self.target[1] - py
+        dist = math.hypot(tx, ty)
+        speed = min(cfg.cruise_speed, max(0.15, dist)) / max(dist, 1e-6)
+        heading = math.atan2(ty, tx) if dist > 0.2 else float("nan")
+        return Guidance(np.array([tx * speed, ty * speed]), heading, "upright", "upright", math.inf, -1)

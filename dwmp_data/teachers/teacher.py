@@ -74,16 +74,15 @@ class PrivilegedTeacher:
         self.walker.set_posture(want)
         self.mode = g.mode
         c, s = math.cos(yaw), math.sin(yaw)
-        v_b = np.array([c * g.velocity_w[0] + s * g.velocity_w[1], -s * g.velocity_w[0] + c * g.velocity_w[1]])
+        vwx, vwy = float(g.velocity_w[0]), float(g.velocity_w[1])
+        vx, vy = c * vwx + s * vwy, -s * vwx + c * vwy
         heading_err = 0.0 if math.isnan(g.heading) else _wrap(g.heading - yaw)
-        wz = float(np.clip(self.cfg.yaw_gain * heading_err, -self.cfg.max_yaw_rate, self.cfg.max_yaw_rate))
+        wz = min(max(self.cfg.yaw_gain * heading_err, -self.cfg.max_yaw_rate), self.cfg.max_yaw_rate)
         if abs(heading_err) > self.cfg.turn_in_place:
-            v_b = v_b * 0.2
-        if not self.walker.posture_settled and want is not UPRIGHT and g.dist_to_face < 0.45:
-            v_b = np.zeros(2)  # wait for the posture ramp just before the obstacle
-        cmd = np.array([v_b[0] / TRACK_VX, v_b[1] / TRACK_VY, wz])
-        cmd[:2] = np.clip(cmd[:2], -1.0, 1.0)
-        return cmd
+            vx, vy = 0.2 * vx, 0.2 * vy
+        if want is not UPRIGHT and g.dist_to_face < 0.45 and not self.walker.posture_settled:
+            vx = vy = 0.0  # wait for the posture ramp just before the obstacle
+        return np.array([min(max(vx / TRACK_VX, -1.0), 1.0), min(max(vy / TRACK_VY, -1.0), 1.0), wz])
 
     def act(self, obs: Observation) -> np.ndarray:
         assert self.field is not None, "call reset(scene, seed) first"

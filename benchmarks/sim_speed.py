@@ -1,0 +1,68 @@
+"""Sim + teacher + depth speed vs the physics-only loop, measured in the same run on one core.
+
+The teacher crosses a fixed set of scenes with depth at 10 Hz; the joint targets it produced
+are then replayed through ``mj_step`` alone on the same scenes (same states, same contacts), so
+the ratio isolates what the teacher, the observation and the depth camera add to the physics.
+
+    python benchmarks/sim_speed.py [--episodes-per-family 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import mujoco
+import numpy as np
+
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.sim.scenes import FAMILIES, make_scene
+from dwmp_data.spec import CONTROL_HZ, DECIMATION
+from dwmp_data.teachers.teacher import PrivilegedTeacher
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes-per-family", type=int, default=2)
+    args = ap.parse_args()
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
+    scenes = [make_scene(f, "seen", s) for f in FAMILIES for s in range(args.episodes_per_family)]
+    teacher = PrivilegedTeacher()
+    env = G1ObstacleEnv(EnvConfig())  # default: depth 64x64 at 10 Hz with noise
+
+    full_s, steps, logs = 0.0, 0, []
+    for i, sc in enumerate(scenes):
+        obs = env.reset(sc, seed=i)
+        teacher.reset(sc, i)
+        actions = []
+        t0 = time.perf_counter()
+        while True:
+            a = teacher.act(obs)
+            obs, _, term, trunc, _ = env.step(a, teacher.gait_phase)
+            actions.append(a)
+            if term or trunc:
+                break
+        full_s += time.perf_counter() - t0
+        steps += len(actions)
+        logs.append(np.asarray(actions))
+
+    phys_s = 0.0
+    for sc, actions in zip(scenes, logs):
+        env.reset(sc, seed=0)
+        m, d = env.m, env.d
+        t0 = time.perf_counter()
+        for a in actions:
+            d.ctrl[:] = a
+            mujoco.mj_step(m, d, nstep=DECIMATION)
+        phys_s += time.perf_counter() - t0
+
+    sim_s = steps / CONTROL_HZ
+    print(f"scenes: {len(scenes)} ({args.episodes_per_family} per family), control steps: {steps} ({sim_s:.0f} s simulated)")
+    print(f"physics only          : {sim_s / phys_s:6.1f}x real time ({phys_s / steps * 1e6:.0f} us/step)")
+    print(f"sim + teacher + depth : {sim_s / full_s:6.1f}x real time ({full_s / steps * 1e6:.0f} us/step)")
+    print(f"ratio full / physics  : {phys_s / full_s:.2f}")
+
+
+if __name__ == "__main__":
+    main()
