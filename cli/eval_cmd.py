@@ -16,8 +16,8 @@ from dwmp_data.sim.scenes import check_split, parse_families
 
 
 def results_table(summary: dict, title: str) -> Table:
-    t = Table(title=title)
-    for col in ("family", "episodes", "success", "contact", "fall", "timeout", "clean success", "mean steps"):
+    t = Table(title=title, caption="contact: any obstacle touch; clean: success without contact; steps: mean length")
+    for col in ("family", "n", "success", "contact", "fall", "timeout", "clean", "steps"):
         t.add_column(col, justify="right" if col != "family" else "left")
     for fam, s in summary.items():
         t.add_row(fam, str(s["episodes"]), *(f"{s[k]:.2f}" for k in ("success", "contact", "fall", "timeout", "clean_success")),
