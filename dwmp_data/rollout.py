@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from dwmp_data.policy import Policy
-from dwmp_data.sim.env import OUTCOMES, EnvConfig, G1ObstacleEnv
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import SceneRecord, make_scene
 
 
@@ -80,5 +80,3 @@ def evaluate(policy: Policy, families: list[str], split: str, episodes: int, see
                 progress(results[-1])
     return results
 
-
-__all__ = ["EpisodeResult", "run_episode", "evaluate", "summarise", "OUTCOMES", "asdict"]

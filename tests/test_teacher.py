@@ -43,19 +43,13 @@ def test_teacher_crosses_a_multi_obstacle_unseen_layout(teacher):
     assert res.outcome == "success" and {"bar", "upright"} <= modes
 
 
-def test_upright_robot_jams_under_the_ceiling(g1_assets):
+def test_upright_robot_jams_under_the_ceiling(g1_assets, monkeypatch):
     """The posture is what makes the ceiling passable: forced upright, the head hits it."""
-    upright = PrivilegedTeacher()
-    res_modes = []
-    orig = planner.crossing_mode
-    try:
-        planner.crossing_mode = lambda c, cfg: "upright"
-        cfg = dataclasses.replace(FAST, contact_terminates=True, max_time_s=15)
-        res, _ = _run(upright, "ceil", cfg=cfg)
-        res_modes.append(res.outcome)
-    finally:
-        planner.crossing_mode = orig
-    assert res_modes[0] in ("contact", "fall", "timeout")
+    monkeypatch.setattr(planner, "crossing_mode", lambda c, cfg: "upright")
+    cfg = dataclasses.replace(FAST, contact_terminates=True, max_time_s=15)
+    res, modes = _run(PrivilegedTeacher(), "ceil", cfg=cfg)
+    assert modes == {"upright"}
+    assert res.outcome in ("contact", "fall", "timeout")
 
 
 def test_exploration_levels_are_drawn_per_episode_and_reproducible(g1_assets):

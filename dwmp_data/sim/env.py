@@ -195,8 +195,3 @@ class G1ObstacleEnv:
         priv = np.concatenate([d.qpos[0:3], d.qpos[3:7], self._target_w, self._prim_table]).astype(np.float32)
         assert priv.shape == (PRIVILEGED.size,)
         return Observation(state, target, self._depth, priv, self.scene, self.step_count / CONTROL_HZ)
-
-    def base_height_top(self) -> float:
-        """Highest point of the robot's collision geoms (for clearance diagnostics)."""
-        g = self.idx.robot_geoms
-        return float(np.max(self.d.geom_xpos[g, 2] + self.m.geom_rbound[g] * (self.m.geom_contype[g] > 0)))
