@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from cli.assets_cmd import assets_command
+from cli.collect_cmd import collect_command
 from cli.eval_cmd import eval_command
 from cli.scene_cmd import scene_command
 
@@ -17,6 +18,7 @@ app = typer.Typer(
 )
 app.command("assets")(assets_command)
 app.command("eval")(eval_command)
+app.command("collect")(collect_command)
 app.command("scene")(scene_command)
 
 

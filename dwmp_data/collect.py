@@ -1,0 +1,189 @@
+"""Collection: run a policy over a deterministic plan of scenes, in parallel, into a sink.
+
+The plan is a pure function of (families, split, seed, difficulty): item ``i`` is family
+``families[i % F]`` with scene seed ``seed + i``, so a longer run extends a shorter one and
+``--resume`` simply continues at the first plan index not yet written. Every episode's
+randomness (scene, exploration, depth noise) comes from its own seed, so the data do not depend
+on the number of workers.
+
+Simulation runs in worker processes (no GIL between envs; measured faster here than a thread
+pool, see benchmarks/RESULTS.md); finished episodes come back in plan order and the writer in the
+main process stores them while the workers simulate on.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+from dwmp_data.episodes import PHASES, EpisodeData, EpisodeMeta, EpisodeRecorder
+from dwmp_data.policy import Policy
+from dwmp_data.rollout import run_episode
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.sim.scenes import check_split, make_scene, parse_families
+
+
+@dataclass(frozen=True)
+class PlanItem:
+    index: int
+    family: str
+    split: str
+    seed: int
+    difficulty: float
+
+
+@dataclass(frozen=True)
+class CollectPlan:
+    families: tuple[str, ...]
+    split: str
+    seed: int
+    difficulty: float = 0.0
+
+    def __post_init__(self):
+        parse_families(list(self.families))
+        check_split(self.split)
+        if self.seed < 0:
+            raise ValueError(f"seed must be non-negative, got {self.seed}")
+
+    def item(self, i: int) -> PlanItem:
+        return PlanItem(i, self.families[i % len(self.families)], self.split, self.seed + i, self.difficulty)
+
+    def items(self, start: int, stop: int) -> list[PlanItem]:
+        return [self.item(i) for i in range(start, stop)]
+
+
+def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> EpisodeData:
+    """One plan item -> one recorded episode."""
+    scene = make_scene(item.family, item.split, item.seed, item.difficulty)
+    rec = EpisodeRecorder()
+    res = run_episode(env, policy, scene, item.seed, on_step=rec)
+    level = getattr(policy, "exploration", None)
+    meta = EpisodeMeta(
+        plan_index=item.index, family=item.family, split=item.split, seed=item.seed, difficulty=item.difficulty,
+        scene=scene.to_json(), outcome=res.outcome, length=res.steps, policy_id=policy.policy_id, phase=phase,
+        exploration=-1 if level is None else int(level), contact_steps=res.contact_steps,
+        episode_return=res.episode_return,
+    )  # fmt: skip
+    return rec.finish(meta)
+
+
+# ------------------------------------------------------------------ worker processes
+_WORKER: dict = {}
+
+
+def _worker_init(policy_factory: Callable[[], Policy], env_cfg: EnvConfig, phase: str) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
+    _WORKER.update(env=G1ObstacleEnv(env_cfg), policy=policy_factory(), phase=phase)
+
+
+def _worker_run(item: PlanItem) -> EpisodeData:
+    return simulate(item, _WORKER["env"], _WORKER["policy"], _WORKER["phase"])
+
+
+def run_plan(
+    items: list[PlanItem], policy_factory: Callable[[], Policy], env_cfg: EnvConfig, workers: int, phase: str = "teacher"
+) -> Iterator[EpisodeData]:
+    """Yield recorded episodes in plan order. ``workers=0`` simulates inline (no processes)."""
+    if phase not in PHASES:
+        raise ValueError(f"unknown phase {phase!r}; choose from {PHASES}")
+    if workers < 0:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    if workers == 0:
+        env, policy = G1ObstacleEnv(env_cfg), policy_factory()
+        for item in items:
+            yield simulate(item, env, policy, phase)
+        return
+    ctx = mp.get_context("spawn")  # fresh interpreters: no forked ONNX / torch thread state
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(policy_factory, env_cfg, phase))
+    try:
+        yield from pool.imap(_worker_run, items, chunksize=1)
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+# ------------------------------------------------------------------ into a dataset
+@dataclass
+class CollectResult:
+    written: int
+    skipped: int  # already in the dataset (resume)
+    frames: int
+    interrupted: bool
+    sim_write_s: float  # seconds the writer spent writing
+
+
+def _plan_key(row_or_item) -> tuple:
+    g = row_or_item.get if isinstance(row_or_item, dict) else lambda k: getattr(row_or_item, k)
+    return (g("family"), g("split"), int(g("seed")), round(float(g("difficulty")), 6))
+
+
+def pending_items(plan: CollectPlan, episodes: int, existing: list[dict], policy_id: str | None = None) -> list[PlanItem]:
+    """Plan items not yet in the dataset; refuses a dataset collected with other arguments."""
+    done = {}
+    for row in existing:
+        i = row.get("plan_index")
+        if i is None or i < 0:
+            raise ValueError("the dataset holds episodes that no collection plan produced (imported or merged); "
+                             "resume is only possible on a dataset written by dwmp collect")  # fmt: skip
+        if _plan_key(row) != _plan_key(plan.item(i)):
+            raise ValueError(f"episode {row['episode_index']} (plan index {i}: {_plan_key(row)}) does not match this "
+                             f"run's plan ({_plan_key(plan.item(i))}); resume with the original --scenes/--split/--seed/--difficulty")  # fmt: skip
+        if policy_id is not None and row.get("policy_id") != policy_id:
+            raise ValueError(f"the dataset was collected by {row.get('policy_id')!r}, not {policy_id!r}")
+        if i in done:
+            raise ValueError(f"plan index {i} appears twice in the dataset (episodes {done[i]} and {row['episode_index']})")
+        done[i] = row["episode_index"]
+    return [plan.item(i) for i in range(episodes) if i not in done]
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def collect_to_dataset(plan: CollectPlan, episodes: int, policy_factory: Callable[[], Policy], env_cfg: EnvConfig,
+                       workers: int, path, repo_id: str, resume: bool = False, phase: str = "teacher",
+                       checkpoint_s: float = 10.0, on_episode=None, on_start=None, log=print) -> CollectResult:  # fmt: skip
+    """Collect ``episodes`` plan items into the LeRobot dataset at ``path``.
+
+    Ctrl-C or SIGTERM stop cleanly: every finished episode is finalized and ``--resume`` continues.
+    """
+    import signal
+    from pathlib import Path
+
+    from dwmp_data.lerobot_io import EpisodeWriter, episode_table
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    path = Path(path)
+    if resume and not path.exists():
+        raise FileNotFoundError(f"--resume: {path} does not exist (drop --resume to create it)")
+    probe_id = policy_factory().policy_id if resume else None
+    writer = EpisodeWriter(path, repo_id, "resume" if resume else "create", checkpoint_s, log=log)
+    try:
+        items = pending_items(plan, episodes, episode_table(path) if resume else [], probe_id)
+    except ValueError:
+        writer.close()
+        raise
+    skipped = episodes - len(items)
+    if on_start is not None:
+        on_start(skipped)
+    written = frames = 0
+    interrupted = False
+    prev = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        for ep in run_plan(items, policy_factory, env_cfg, workers, phase):
+            writer.write(ep)
+            written += 1
+            frames += len(ep)
+            if on_episode is not None:
+                on_episode(ep)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, prev)
+        writer.close()
+    return CollectResult(written, skipped, frames, interrupted, writer.stats.write_s)
