@@ -11,6 +11,7 @@ import typer
 from rich.console import Console
 
 from dwmp_data.assets import AssetError
+from dwmp_data.lerobot_io import DatasetError
 from dwmp_data.sim.scenes import SceneError
 
 console = Console(stderr=True)

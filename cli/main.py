@@ -6,6 +6,7 @@ import typer
 
 from cli.assets_cmd import assets_command
 from cli.collect_cmd import collect_command
+from cli.dataset_cmd import app as dataset_app
 from cli.eval_cmd import eval_command
 from cli.scene_cmd import scene_command
 
@@ -20,6 +21,7 @@ app.command("assets")(assets_command)
 app.command("eval")(eval_command)
 app.command("collect")(collect_command)
 app.command("scene")(scene_command)
+app.add_typer(dataset_app, name="dataset")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dwmp_data.episodes import PHASES, EpisodeData, EpisodeMeta
@@ -322,6 +323,16 @@ def data_files(path: Path) -> list[Path]:
     if not files:
         raise DatasetError(f"{path} has no data files")
     return files
+
+
+def column_numpy(col) -> np.ndarray:
+    """A numeric parquet column (scalar or fixed-size list) as a (rows, ...) numpy array."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if pa.types.is_fixed_size_list(arr.type):
+        return arr.flatten().to_numpy(zero_copy_only=False).reshape(len(arr), arr.type.list_size)
+    if pa.types.is_list(arr.type):
+        return np.stack([np.asarray(x) for x in arr.to_pylist()]) if len(arr) else np.zeros((0,))
+    return arr.to_numpy(zero_copy_only=False)
 
 
 def episode_table(path: Path) -> list[dict]:

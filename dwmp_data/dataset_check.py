@@ -1,0 +1,200 @@
+"""``dwmp dataset info`` and ``dwmp dataset validate``: what a dataset holds, and what is wrong with it.
+
+Validation reads the parquet files directly (never the frame cache) so that it also works on a
+dataset the sampler would refuse.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from dwmp_data.episodes import PHASES
+from dwmp_data.lerobot_io import (
+    DEPTH_KEY, META_COLUMNS, DatasetError, check_schema, column_numpy, data_files, episode_table, read_info,
+)  # fmt: skip
+from dwmp_data.sim.env import OUTCOMES
+from dwmp_data.sim.scenes import FAMILIES, SPLITS
+from dwmp_data.spec import DEPTH_FAR
+
+FLOAT_KEYS = ("observation.state", "observation.target", "observation.privileged", "action", "next.reward")
+
+
+def disk_size(path: Path) -> int:
+    return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
+
+
+def dataset_info(path: Path) -> dict:
+    path = Path(path)
+    info = read_info(path)
+    eps = episode_table(path)
+    fams: dict[str, dict] = defaultdict(lambda: {"episodes": 0, "frames": 0, "success": 0, "contact": 0})
+    for r in eps:
+        f = fams[r.get("family") or "?"]
+        f["episodes"] += 1
+        f["frames"] += r["length"]
+        f["success"] += r.get("outcome") == "success"
+        f["contact"] += (r.get("contact_steps") or 0) > 0
+    families = {k: {**v, "success_rate": v["success"] / v["episodes"], "contact_rate": v["contact"] / v["episodes"]}
+                for k, v in fams.items()}  # fmt: skip
+    return {
+        "path": str(path),
+        "fps": info.get("fps"),
+        "robot_type": info.get("robot_type"),
+        "episodes": len(eps),
+        "frames": sum(r["length"] for r in eps),
+        "families": families,
+        "phases": dict(Counter(r.get("phase") for r in eps)),
+        "splits": dict(Counter(r.get("split") for r in eps)),
+        "features": {k: {"dtype": v["dtype"], "shape": list(v["shape"])} for k, v in info["features"].items()},
+        "size_bytes": disk_size(path),
+    }
+
+
+def content_hash(path: Path) -> str:
+    """sha256 over every column of every frame in global index order: equal data, equal hash."""
+    h = hashlib.sha256()
+    files = []
+    for f in data_files(path):
+        first = pq.read_table(f, columns=["index"]).column("index")
+        files.append((int(first[0].as_py()) if len(first) else 0, f))
+    for _, f in sorted(files):
+        t = pq.read_table(f)
+        order = np.argsort(t.column("index").to_numpy(), kind="stable")
+        t = t.take(order)
+        for name in sorted(t.column_names):
+            col = t.column(name).combine_chunks()
+            if name == DEPTH_KEY:
+                for b in col.field("bytes").to_pylist():
+                    h.update(b)
+            else:
+                h.update(name.encode())
+                for buf in col.buffers():
+                    if buf is not None:
+                        h.update(buf)
+    return h.hexdigest()
+
+
+def _depth_max(col) -> tuple[int, int]:
+    from PIL import Image
+
+    mx, bad = 0, 0
+    for b in col.combine_chunks().field("bytes").to_pylist():
+        try:
+            a = np.asarray(Image.open(io.BytesIO(b)))
+        except Exception:  # noqa: BLE001 - any undecodable image is a problem to report
+            bad += 1
+            continue
+        mx = max(mx, int(a.max()))
+    return mx, bad
+
+
+def validate(path: Path, max_problems: int = 50) -> list[str]:
+    """A readable list of problems; empty when the dataset is sound."""
+    path = Path(path)
+    problems: list[str] = []
+
+    def bad(msg: str) -> None:
+        if len(problems) < max_problems:
+            problems.append(msg)
+
+    try:
+        info = read_info(path)
+        check_schema(path)
+    except DatasetError as e:
+        return [str(e)]
+    fps = info["fps"]
+    try:
+        files = data_files(path)
+    except DatasetError as e:
+        return [str(e)]
+    ep_frames: dict[int, list[int]] = defaultdict(list)
+    meta_values: dict[int, dict] = {}
+    total = 0
+    for f in files:
+        try:
+            t = pq.read_table(f)
+        except Exception as e:  # noqa: BLE001 - a corrupt/truncated parquet is reported, not raised
+            bad(f"{f.relative_to(path)}: unreadable parquet ({type(e).__name__}: {str(e)[:120]})")
+            continue
+        total += t.num_rows
+        for k in FLOAT_KEYS:
+            vals = column_numpy(t.column(k))
+            n_bad = int((~np.isfinite(vals)).sum())
+            if n_bad:
+                bad(f"{f.name}: {k} has {n_bad} NaN/inf value(s)")
+        mx, undecodable = _depth_max(t.column(DEPTH_KEY))
+        if undecodable:
+            bad(f"{f.name}: {undecodable} depth image(s) cannot be decoded")
+        if mx > round(DEPTH_FAR * 1000):
+            bad(f"{f.name}: depth reaches {mx} mm, beyond the {DEPTH_FAR} m far clip")
+        ep = t.column("episode_index").to_numpy()
+        fi = t.column("frame_index").to_numpy()
+        ts = t.column("timestamp").to_numpy()
+        idx = t.column("index").to_numpy()
+        off = np.abs(ts - fi / fps)
+        if (off > 1e-4).any():
+            bad(f"{f.name}: {int((off > 1e-4).sum())} timestamp(s) differ from frame_index/fps (worst {off.max():.4f} s)")
+        done = t.column("next.done").to_numpy(zero_copy_only=False)
+        metas = {c: t.column(c).to_pylist() for c in META_COLUMNS}
+        for i in range(len(ep)):
+            e = int(ep[i])
+            ep_frames[e].append((int(idx[i]), int(fi[i]), bool(done[i])))
+            row = {c: metas[c][i] for c in META_COLUMNS}
+            first = meta_values.setdefault(e, row)
+            if row != first:
+                bad(f"episode {e}: episode metadata changes within the episode")
+                meta_values[e] = row
+    if total != info.get("total_frames"):
+        bad(f"info.json says {info.get('total_frames')} frames, the data files hold {total}")
+    if sorted(ep_frames) != list(range(len(ep_frames))):
+        bad(f"episode indices are not contiguous 0..{len(ep_frames) - 1}")
+    if len(ep_frames) != info.get("total_episodes"):
+        bad(f"info.json says {info.get('total_episodes')} episodes, the data files hold {len(ep_frames)}")
+    lengths = _episode_lengths(path, bad)
+    next_index = 0
+    for e in sorted(ep_frames):
+        fr = sorted(ep_frames[e])
+        gidx = [g for g, _, _ in fr]
+        if [f for _, f, _ in fr] != list(range(len(fr))):
+            bad(f"episode {e}: frame_index is not 0..{len(fr) - 1}")
+        if gidx != list(range(next_index, next_index + len(fr))):
+            bad(f"episode {e}: global indices are not contiguous from {next_index}")
+        next_index = gidx[-1] + 1 if gidx else next_index
+        if [d for _, _, d in fr] != [False] * (len(fr) - 1) + [True]:
+            bad(f"episode {e}: next.done must be true on the last frame only")
+        if lengths is not None and lengths.get(e) != len(fr):
+            bad(f"episode {e}: meta/episodes says length {lengths.get(e)}, data has {len(fr)} frames")
+        m = meta_values.get(e, {})
+        missing = [c for c in META_COLUMNS if m.get(c) is None]
+        if missing:
+            bad(f"episode {e}: metadata missing {missing}")
+        if m.get("episode.phase") not in PHASES:
+            bad(f"episode {e}: phase {m.get('episode.phase')!r} is not one of {PHASES}")
+        if m.get("episode.phase") != "real":
+            if m.get("episode.family") not in FAMILIES or m.get("episode.split") not in SPLITS:
+                bad(f"episode {e}: unknown family/split {m.get('episode.family')!r}/{m.get('episode.split')!r}")
+            if m.get("episode.outcome") not in OUTCOMES:
+                bad(f"episode {e}: unknown outcome {m.get('episode.outcome')!r}")
+    return problems
+
+
+def _episode_lengths(path: Path, bad) -> dict[int, int] | None:
+    files = sorted((path / "meta" / "episodes").glob("*/*.parquet"))
+    if not files:
+        bad("meta/episodes holds no episode metadata")
+        return None
+    out = {}
+    for f in files:
+        try:
+            t = pq.read_table(f, columns=["episode_index", "length"]).to_pydict()
+        except Exception as e:  # noqa: BLE001
+            bad(f"meta/episodes/{f.parent.name}/{f.name}: unreadable ({type(e).__name__})")
+            continue
+        out.update(zip(t["episode_index"], t["length"]))
+    return out
