@@ -57,27 +57,32 @@ def dataset_info(path: Path) -> dict:
 
 
 def content_hash(path: Path) -> str:
-    """sha256 over every column of every frame in global index order: equal data, equal hash."""
-    h = hashlib.sha256()
+    """sha256 over every column's values in global frame order: equal data, equal hash, however the
+    frames are split into files (a resumed collection equals an uninterrupted one)."""
     files = []
     for f in data_files(path):
-        first = pq.read_table(f, columns=["index"]).column("index")
-        files.append((int(first[0].as_py()) if len(first) else 0, f))
+        idx = pq.read_table(f, columns=["index"]).column("index").to_numpy()
+        files.append((int(idx.min()) if len(idx) else 0, f))
+    hashers: dict[str, hashlib._Hash] = {}
     for _, f in sorted(files):
         t = pq.read_table(f)
-        order = np.argsort(t.column("index").to_numpy(), kind="stable")
-        t = t.take(order)
-        for name in sorted(t.column_names):
+        t = t.take(np.argsort(t.column("index").to_numpy(), kind="stable"))
+        for name in t.column_names:
+            h = hashers.setdefault(name, hashlib.sha256())
             col = t.column(name).combine_chunks()
             if name == DEPTH_KEY:
                 for b in col.field("bytes").to_pylist():
-                    h.update(b)
+                    h.update(len(b).to_bytes(8, "little") + b)
+            elif col.type == "string" or str(col.type) in ("string", "large_string"):
+                for v in col.to_pylist():
+                    e = (v or "").encode()
+                    h.update(len(e).to_bytes(8, "little") + e)
             else:
-                h.update(name.encode())
-                for buf in col.buffers():
-                    if buf is not None:
-                        h.update(buf)
-    return h.hexdigest()
+                h.update(np.ascontiguousarray(column_numpy(col)).tobytes())
+    total = hashlib.sha256()
+    for name in sorted(hashers):
+        total.update(name.encode() + hashers[name].digest())
+    return total.hexdigest()
 
 
 def _depth_max(col) -> tuple[int, int]:

@@ -17,7 +17,8 @@ code. Measured choices (lerobot 0.6.1, see benchmarks/RESULTS.md):
   rolls a killed dataset back to its last checkpoint. Ctrl-C / SIGTERM finalize at once.
 - lerobot embeds image bytes with a per-row ``datasets.map`` (~1 ms per frame, more than the
   physics); :func:`batched_image_embedding` runs the same ``embed_table_storage`` per batch
-  instead. The files it writes are byte-identical (tested).
+  instead. The data and schema written are identical (tested); only the ``datasets`` cache
+  fingerprint recorded in the parquet footer differs.
 """
 
 from __future__ import annotations
@@ -128,7 +129,7 @@ def check_schema(path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE) -> None
 # ---------------------------------------------------------------- lerobot performance fix
 @contextlib.contextmanager
 def batched_image_embedding(batch_size: int = 1024):
-    """Run lerobot's image embedding per batch instead of per row (same bytes, ~4x cheaper)."""
+    """Run lerobot's image embedding per batch instead of per row (same data, ~4x cheaper)."""
     import datasets
     import lerobot.datasets.dataset_writer as writer_mod
     from datasets.table import embed_table_storage

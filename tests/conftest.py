@@ -24,3 +24,31 @@ def g1_assets():
         return assets.verify()
     except assets.AssetError as e:
         pytest.fail(f"{e}\n(the Makefile's `make test` runs `dwmp assets` first)")
+
+
+TINY = dict(families=("ceil", "narrow"), split="seen", seed=0, episodes=4)
+
+
+def collect_tiny(path, workers: int = 0, episodes: int = TINY["episodes"]):
+    """A small real dataset: the privileged teacher with all exploration levels, written by dwmp."""
+    from cli.policies import policy_factory
+    from dwmp_data.collect import CollectPlan, collect_to_dataset
+    from dwmp_data.sim.env import EnvConfig
+
+    plan = CollectPlan(TINY["families"], TINY["split"], TINY["seed"])
+    return collect_to_dataset(plan, episodes, policy_factory("teacher", "all"), EnvConfig(), workers, path,
+                              "local/tiny", log=lambda *_: None)  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, g1_assets):
+    path = tmp_path_factory.mktemp("datasets") / "local" / "tiny"
+    collect_tiny(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_hash(tiny_dataset):
+    from dwmp_data.dataset_check import content_hash
+
+    return content_hash(tiny_dataset)

@@ -1,0 +1,169 @@
+"""dwmp collect: the real LeRobot format, determinism, interruption and resume, clear errors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from dwmp_data.collect import CollectPlan, simulate
+from dwmp_data.dataset_check import content_hash, validate
+from dwmp_data.lerobot_io import DEPTH_KEY, _lerobot, batched_image_embedding, episode_table
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.spec import ACTION, STATE
+
+from conftest import TINY, collect_tiny
+
+CLI = [sys.executable, "-m", "cli.main"]
+
+
+def collect_cli(root, *extra, episodes=TINY["episodes"]):
+    return [*CLI, "collect", "--policy", "teacher", "--scenes", ",".join(TINY["families"]), "--split", TINY["split"],
+            "--episodes", str(episodes), "--seed", str(TINY["seed"]), "--root", str(root), "--repo-id", "local/tiny",
+            "--exploration", "all", *extra]  # fmt: skip
+
+
+def test_stock_lerobot_reads_what_was_simulated(tiny_dataset):
+    ds = _lerobot()("local/tiny", root=tiny_dataset, video_backend="pyav")
+    assert ds.num_episodes == 4 and ds.fps == 50
+    assert ds.meta.features["observation.state"]["names"] == STATE.names
+    assert ds.meta.features["action"]["names"] == ACTION.names
+    assert ds.meta.features[DEPTH_KEY]["info"]["is_depth_map"] is True
+    # Re-simulate plan item 1 and compare frame by frame: same physics, same depth to the millimetre.
+    from cli.policies import make_policy
+
+    item = CollectPlan(TINY["families"], TINY["split"], TINY["seed"]).item(1)
+    ep = simulate(item, G1ObstacleEnv(EnvConfig()), make_policy("teacher", "all"), "teacher")
+    row = episode_table(tiny_dataset)[1]
+    assert row["length"] == len(ep) and row["family"] == "narrow" and row["seed"] == item.seed
+    for t in (0, 7, len(ep) - 1):
+        frame = ds[row["from"] + t]
+        np.testing.assert_array_equal(frame[DEPTH_KEY][0].numpy(), ep.depth_mm[t])
+        np.testing.assert_array_equal(frame["observation.state"].numpy(), ep.state[t])
+        np.testing.assert_array_equal(frame["action"].numpy(), ep.action[t])
+        assert frame["episode.family"] == "narrow" and frame["episode.phase"] == "teacher"
+    assert bool(ds[row["to"] - 1]["next.done"]) and not bool(ds[row["from"]]["next.done"])
+    assert validate(tiny_dataset) == []
+
+
+def test_batched_embedding_writes_the_same_data_as_stock(tmp_path, g1_assets, monkeypatch):
+    """The lerobot performance fix must not change the data or the schema of the files."""
+    import contextlib
+    import json
+
+    import pyarrow.parquet as pq
+
+    import dwmp_data.lerobot_io as io_mod
+    from cli.policies import make_policy
+
+    item = CollectPlan(("ceil",), "seen", 5).item(0)
+    ep = simulate(item, G1ObstacleEnv(EnvConfig()), make_policy("teacher", "0"), "teacher")
+    for name in ("fixed", "stock"):
+        if name == "stock":  # lerobot's own per-row embedding
+            monkeypatch.setattr(io_mod, "batched_image_embedding", contextlib.nullcontext)
+        w = io_mod.EpisodeWriter(tmp_path / name, "local/x", log=lambda *_: None)
+        w.write(ep)
+        w.close()
+    f, s = (tmp_path / n / "data/chunk-000/file-000.parquet" for n in ("fixed", "stock"))
+    assert pq.read_table(f).equals(pq.read_table(s))
+
+    def hf_meta(p):  # the footer's datasets metadata, minus its transformation fingerprint
+        meta = json.loads(pq.read_schema(p).metadata[b"huggingface"])
+        meta.pop("fingerprint", None)
+        return meta
+
+    assert hf_meta(f) == hf_meta(s)
+    assert pq.read_schema(f).remove_metadata().equals(pq.read_schema(s).remove_metadata())
+
+
+def test_same_arguments_same_data_with_parallel_workers(tiny_hash, tmp_path):
+    r = subprocess.run(collect_cli(tmp_path, "--workers", "2"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert content_hash(tmp_path / "local" / "tiny") == tiny_hash
+
+
+def _wait_for_episodes(path, n, proc, timeout=300):
+    t0 = time.time()
+    ck = path / "meta" / "dwmp_checkpoint.json"
+    while time.time() - t0 < timeout:
+        if proc.poll() is not None:
+            pytest.fail(f"collect ended early: {proc.communicate()[1][-2000:]}")
+        if ck.exists():
+            info = json.loads((path / "meta" / "info.json").read_text())
+            if info.get("total_episodes", 0) >= n:
+                return
+        time.sleep(0.05)
+    pytest.fail("collect made no progress")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_interrupted_collection_keeps_episodes_and_resumes_exactly(sig, tiny_hash, tmp_path):
+    path = tmp_path / "local" / "tiny"
+    proc = subprocess.Popen(collect_cli(tmp_path, "--workers", "1", "--checkpoint-s", "0"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    _wait_for_episodes(path, 1, proc)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    if sig == signal.SIGINT:
+        assert proc.returncode == 130, err[-2000:]
+        assert "--resume" in err
+        kept = _lerobot()("local/tiny", root=path, video_backend="pyav").num_episodes  # loads as it is
+        assert 1 <= kept < TINY["episodes"] and validate(path) == []
+    r = subprocess.run(collect_cli(tmp_path, "--resume"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert [row["plan_index"] for row in episode_table(path)] == list(range(TINY["episodes"]))
+    assert content_hash(path) == tiny_hash
+
+
+def test_existing_dataset_is_never_overwritten(tiny_dataset, tiny_hash, tmp_path):
+    root = tiny_dataset.parent.parent
+    r = subprocess.run(collect_cli(root), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "already exists" in " ".join(r.stderr.split())
+    r = subprocess.run([*collect_cli(root, "--resume")[:-0]] if False else collect_cli(root, "--resume", "--seed", "1"),
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 2
+    assert content_hash(tiny_dataset) == tiny_hash
+
+
+def test_other_schema_is_refused(tmp_path, g1_assets):
+    other = tmp_path / "local" / "tiny"
+    ds = _lerobot().create("local/tiny", fps=30, features={"x": {"dtype": "float32", "shape": (2,), "names": None}},
+                           root=other, use_videos=False)  # fmt: skip
+    ds.add_frame({"x": np.zeros(2, np.float32), "task": "t"})
+    ds.save_episode()
+    ds.finalize()
+    before = sorted((p.relative_to(other), p.stat().st_size) for p in other.rglob("*") if p.is_file())
+    r = subprocess.run(collect_cli(tmp_path, "--resume"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "fps" in r.stderr
+    after = sorted((p.relative_to(other), p.stat().st_size) for p in other.rglob("*") if p.is_file())
+    assert before == after
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [(("--scenes", "ceil,lava"), "unknown scene family"), (("--policy", "student"), "unknown policy"),
+     (("--repo-id", "no-slash"), "owner/name"), (("--exploration", "5"), "exploration levels")],
+)  # fmt: skip
+def test_bad_arguments_fail_before_anything_is_written(extra, message, tmp_path):
+    r = subprocess.run([*collect_cli(tmp_path), *extra], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and message in " ".join(r.stderr.split())
+    assert not any(tmp_path.iterdir())
+
+
+def test_workers_zero_and_resume_api(tmp_path, tiny_hash):
+    path = tmp_path / "local" / "tiny"
+    first = collect_tiny(path, episodes=2)
+    assert first.written == 2 and not first.interrupted
+    from cli.policies import policy_factory
+    from dwmp_data.collect import collect_to_dataset
+
+    plan = CollectPlan(TINY["families"], TINY["split"], TINY["seed"])
+    res = collect_to_dataset(plan, 4, policy_factory("teacher", "all"), EnvConfig(), 0, path, "local/tiny",
+                             resume=True, log=lambda *_: None)  # fmt: skip
+    assert (res.skipped, res.written) == (2, 2)
+    assert content_hash(path) == tiny_hash
+    assert os.environ.get("HF_HUB_OFFLINE") == "1"
