@@ -1,0 +1,71 @@
+"""The window sampler returns exactly what stock LeRobotDataset(delta_timestamps) returns."""
+
+import numpy as np
+import pytest
+
+from dwmp_data.lerobot_io import DEPTH_KEY, DatasetError, _lerobot
+from dwmp_data.sampler import FrameStore, WindowFilter, WindowSampler, fingerprint
+
+KEYS = ("observation.state", "observation.target", DEPTH_KEY, "action", "next.reward", "next.done")
+
+
+@pytest.fixture(scope="module")
+def store(tiny_dataset, tmp_path_factory):
+    return FrameStore.open(tiny_dataset, cache_dir=tmp_path_factory.mktemp("frames"))
+
+
+def test_windows_equal_stock_delta_timestamps(store, tiny_dataset):
+    T = 16
+    sampler = WindowSampler(store, T, keys=KEYS, part="all")
+    stock = _lerobot()("local/tiny", root=tiny_dataset, video_backend="pyav",
+                       delta_timestamps={k: [i / 50 for i in range(T)] for k in KEYS})  # fmt: skip
+    eps = store.episodes
+    probes = {0, 3, eps[0]["to"] - 1, eps[0]["to"] - 5, eps[1]["from"], eps[-1]["to"] - 1, eps[-1]["to"] - T}
+    for i in sorted(probes):
+        mine, ref = sampler.window_at(i), stock[i]
+        for k in KEYS:
+            want = ref[k].numpy()
+            if k == DEPTH_KEY:
+                want = want[:, 0]  # stock: (T, 1, H, W) float32 millimetres
+            np.testing.assert_array_equal(want, mine[k].astype(want.dtype), err_msg=f"{k} at {i}")
+            np.testing.assert_array_equal(ref[f"{k}_is_pad"].numpy(), mine["is_pad"], err_msg=f"pad at {i}")
+    assert sampler.window_at(eps[0]["to"] - 1)["is_pad"].sum() == T - 1
+
+
+def test_batches_shapes_and_no_cross_episode_leak(store):
+    s = WindowSampler(store, 32, keys=KEYS, seed=1)
+    b = s.sample(64)
+    assert b[DEPTH_KEY].shape == (64, 32, 64, 64) and b[DEPTH_KEY].dtype == np.uint16
+    assert b["observation.state"].shape == (64, 32, 100) and b["is_pad"].shape == (64, 32)
+    ep_of = np.empty(store.episodes[-1]["to"], int)
+    for r in store.episodes:
+        ep_of[r["from"] : r["to"]] = r["episode_index"]
+    assert np.all(ep_of[b["index"]] == ep_of[b["index"][:, :1]])
+    assert np.all(np.diff(b["index"], axis=1) >= 0)
+    np.testing.assert_array_equal(WindowSampler(store, 32, keys=KEYS, seed=1).sample(64)["index"], b["index"])
+
+
+def test_filters_splits_and_full_windows(store):
+    narrow = WindowSampler(store, 8, filter=WindowFilter(families=("narrow",)), part="all")
+    assert {r["family"] for r in narrow.episodes} == {"narrow"}
+    full = WindowSampler(store, 50, part="all", pad=False)
+    assert not full.sample(200)["is_pad"].any()
+    train = WindowSampler(store, 8, part="train", val_fraction=0.5)
+    val = WindowSampler(store, 8, part="val", val_fraction=0.5)
+    ids = lambda s: {r["episode_index"] for r in s.episodes}  # noqa: E731
+    assert ids(train).isdisjoint(ids(val)) and ids(train) | ids(val) == ids(WindowSampler(store, 8, part="all"))
+    with pytest.raises(DatasetError, match="no train windows"):
+        WindowSampler(store, 8, filter=WindowFilter(families=("bar",)))
+    with pytest.raises(DatasetError, match="no feature"):
+        WindowSampler(store, 8, keys=("observation.lidar",))
+
+
+def test_cache_is_keyed_by_the_data(tiny_dataset, tmp_path):
+    import shutil
+
+    copy = tmp_path / "local" / "copy"
+    shutil.copytree(tiny_dataset, copy)
+    before = fingerprint(copy)
+    f = sorted((copy / "data").glob("*/*.parquet"))[0]
+    f.touch()
+    assert fingerprint(copy) != before
