@@ -32,9 +32,15 @@ install: $(STAMP)
 assets: install
 	$(BIN)/dwmp assets
 
+DEMO_DATASET := datasets/local/demo_teacher
+
 demo: assets
-	$(BIN)/dwmp eval --policy teacher --scenes ceil,bar,narrow,mbar,mceilbar --split seen --episodes 4 --seed 0 --json out/demo/eval_seen.json
+	$(BIN)/dwmp eval --policy teacher --scenes ceil,bar,narrow,mbar,mceilbar --split seen --episodes 3 --seed 0 --json out/demo/eval_seen.json
 	$(BIN)/dwmp eval --policy teacher --scenes ceil,bar,narrow,mbar,mceilbar --split unseen --episodes 2 --seed 0 --json out/demo/eval_unseen.json
+	$(BIN)/dwmp collect --policy teacher --scenes ceil,bar,narrow,mbar,mceilbar --split seen --episodes 10 --seed 0 \
+	  --root datasets --repo-id local/demo_teacher --workers 2 $$( [ -d $(DEMO_DATASET) ] && echo --resume )
+	$(BIN)/dwmp dataset validate $(DEMO_DATASET)
+	$(BIN)/dwmp dataset info $(DEMO_DATASET)
 
 test: assets
 	$(BIN)/python -m pytest -q
@@ -42,6 +48,8 @@ test: assets
 bench: assets
 	$(BIN)/python benchmarks/sim_speed.py
 	$(BIN)/python benchmarks/teacher_eval.py
+	$(BIN)/python benchmarks/collect_speed.py
+	$(BIN)/python benchmarks/sampler_speed.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache out

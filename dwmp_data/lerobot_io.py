@@ -340,6 +340,8 @@ def episode_table(path: Path) -> list[dict]:
     """One dict per episode: ``episode_index``, ``length``, ``from``/``to`` global frame index, and
     the ``episode.*`` metadata (from its first frame). Reads only these columns."""
     rows: dict[int, dict] = {}
+    if read_info(path).get("total_episodes", 0) == 0:
+        return []  # a freshly created (or rolled-back) dataset has no data files yet
     for f in data_files(path):
         pf = pq.ParquetFile(f)
         meta_cols = [c for c in META_COLUMNS if c in pf.schema_arrow.names]

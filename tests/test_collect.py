@@ -12,7 +12,7 @@ import pytest
 
 from dwmp_data.collect import CollectPlan, simulate
 from dwmp_data.dataset_check import content_hash, validate
-from dwmp_data.lerobot_io import DEPTH_KEY, _lerobot, batched_image_embedding, episode_table
+from dwmp_data.lerobot_io import DEPTH_KEY, EpisodeWriter, _lerobot, batched_image_embedding, episode_table
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.spec import ACTION, STATE
 
@@ -119,12 +119,21 @@ def test_interrupted_collection_keeps_episodes_and_resumes_exactly(sig, tiny_has
     assert content_hash(path) == tiny_hash
 
 
+def test_resume_from_a_dataset_killed_before_its_first_episode(tiny_hash, tmp_path):
+    """Killed between creation and the first checkpointed episode: the empty dataset resumes."""
+    path = tmp_path / "local" / "tiny"
+    EpisodeWriter(path, "local/tiny", "create")  # created, finalized empty, never closed
+    assert episode_table(path) == []
+    r = subprocess.run(collect_cli(tmp_path, "--resume"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert content_hash(path) == tiny_hash
+
+
 def test_existing_dataset_is_never_overwritten(tiny_dataset, tiny_hash, tmp_path):
     root = tiny_dataset.parent.parent
     r = subprocess.run(collect_cli(root), capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "already exists" in " ".join(r.stderr.split())
-    r = subprocess.run([*collect_cli(root, "--resume")[:-0]] if False else collect_cli(root, "--resume", "--seed", "1"),
-                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    r = subprocess.run(collect_cli(root, "--resume", "--seed", "1"), capture_output=True, text=True, timeout=300)
     assert r.returncode == 2
     assert content_hash(tiny_dataset) == tiny_hash
 
