@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import shutil
 import zlib
 from dataclasses import dataclass, field
@@ -44,7 +45,9 @@ def fingerprint(path: Path) -> str:
 
 
 def cache_root() -> Path:
-    return dwmp_home() / "cache" / "frames"
+    """``$DWMP_CACHE`` if set, else ``$DWMP_HOME/cache/frames``."""
+    env = os.environ.get("DWMP_CACHE")
+    return Path(env) if env else dwmp_home() / "cache" / "frames"
 
 
 def _decode_depth(col: pa.ChunkedArray, shape: tuple[int, int]) -> np.ndarray:

@@ -174,3 +174,13 @@ PRIVILEGED = Layout(
 #: Depth image defaults (the camera itself is configured in sim/depth.py).
 DEPTH_SHAPE = (64, 64)
 DEPTH_FAR = 3.0
+
+
+def wire_signature(depth_shape: tuple[int, int] = DEPTH_SHAPE) -> str:
+    """A short hash of every slot name and the depth format: checkpoints and logs carry it, and a
+    reader refuses data of another wire format instead of misreading it."""
+    import hashlib
+
+    text = "|".join([*STATE.names, *TARGET.names, *ACTION.names, *PRIVILEGED.names,
+                     f"depth{tuple(depth_shape)}mm far{DEPTH_FAR}"])  # fmt: skip
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -15,6 +15,7 @@ from dwmp_data import assets  # noqa: E402
 @pytest.fixture(scope="session", autouse=True)
 def _hf_home(tmp_path_factory):
     os.environ.setdefault("HF_HOME", str(tmp_path_factory.mktemp("hf_home")))
+    os.environ.setdefault("DWMP_CACHE", str(tmp_path_factory.mktemp("frame_cache")))
 
 
 @pytest.fixture(scope="session")

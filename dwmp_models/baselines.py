@@ -1,0 +1,126 @@
+"""The paper's baselines behind the world-model interface (Fig. 5, Table I).
+
+- ``DreamerRSSM``: DreamerV3-style, one RSSM latent for both modalities: the posterior sees a depth
+  conv embedding and a proprioception embedding, the GRU is driven by the real actions a_{t-1},
+  and decoders reconstruct depth, proprioception and reward. Open-loop imagination is fed the
+  logged actions (they are inputs, not observations), as DreamerV3's open-loop videos are.
+- ``FrameVAE``: a per-frame conv VAE on depth with no temporal model (it cannot imagine); its
+  policy input is [normalised proprioception, posterior mean].
+Both share the RSSM core, the conv encoder/decoder and the loss conventions of DepthDreamer.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dwmp_models.batch import ACTION_DIM, PROP_DIM, Batch
+from dwmp_models.depth_dreamer import RSSM, DepthDreamer, pixel_sq_error, shift_actions
+from dwmp_models.layers import ConvDecoder, ConvEncoder, gaussian_params, kl_diag, masked_mean, mlp
+from dwmp_models.world_model import WorldModelConfig
+
+
+class DreamerRSSM(nn.Module):
+    kind = "dreamer"
+    can_imagine = True
+
+    def __init__(self, cfg: WorldModelConfig):
+        super().__init__()
+        self.cfg = rc = cfg.rssm()
+        self.depth_enc = ConvEncoder(rc.channels, cfg.depth_shape)
+        self.prop_enc = mlp(PROP_DIM, rc.hidden, rc.hidden, 1)
+        self.rssm = RSSM(self.depth_enc.out_dim + rc.hidden, ACTION_DIM, rc)
+        self.depth_dec = ConvDecoder(self.rssm.feature_dim, self.depth_enc)
+        self.prop_dec = mlp(self.rssm.feature_dim, PROP_DIM, rc.hidden, 2)
+        self.reward_head = mlp(self.rssm.feature_dim, 1, rc.hidden, 1)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.rssm.feature_dim
+
+    def _embed(self, prop, depth):
+        assert prop.shape[-1] == PROP_DIM, f"proprioception {tuple(prop.shape)}, expected last dim {PROP_DIM}"
+        return torch.cat([self.depth_enc(depth), self.prop_enc(prop)], -1)
+
+    def forward(self, batch: Batch):
+        st = self.rssm.observe(self._embed(batch.prop, batch.depth), shift_actions(batch.action))
+        feat = DepthDreamer.features(st)
+        m = batch.mask
+        depth_rec = masked_mean(pixel_sq_error(self.depth_dec(feat), batch.depth), m)
+        prop_rec = masked_mean((self.prop_dec(feat) - batch.prop).square().sum(-1), m)
+        rew = masked_mean((self.reward_head(feat).squeeze(-1) - batch.reward).square(), m)
+        kl_loss, kl = self.rssm.kl_loss(st, m)
+        loss = depth_rec + prop_rec + self.cfg.w_reward * rew + self.cfg.beta * kl_loss
+        n_pix = batch.depth.shape[-1] * batch.depth.shape[-2]
+        return loss, {"depth_rec": depth_rec, "depth_mse": depth_rec / n_pix, "prop_rec": prop_rec,
+                      "reward": rew, "kl": kl, "loss": loss}  # fmt: skip
+
+    @torch.no_grad()
+    def reconstruct(self, batch: Batch) -> dict:
+        st = self.rssm.observe(self._embed(batch.prop, batch.depth), shift_actions(batch.action), sample=False)
+        feat = DepthDreamer.features(st)
+        return {"depth": self.depth_dec(feat), "prop": self.prop_dec(feat)}
+
+    @torch.no_grad()
+    def imagine(self, batch: Batch, context: int, horizon: int) -> dict:
+        """Posterior over [0, context), then the prior fed the logged actions a_{c-1 .. c+K-2}."""
+        B, T = batch.shape
+        assert 1 <= context and context + horizon - 1 <= T, f"context {context} + horizon {horizon} vs window {T}"
+        ctx = batch.slice(0, context)
+        st = self.rssm.observe(self._embed(ctx.prop, ctx.depth), shift_actions(ctx.action), sample=False)
+        acts = batch.action[:, context - 1 : context - 1 + horizon]
+        im = self.rssm.imagine(st["h"][:, -1], st["s"][:, -1], acts)
+        feat = DepthDreamer.features(im)
+        return {"depth": self.depth_dec(feat), "prop": self.prop_dec(feat)}
+
+    def initial_state(self, batch: int, device=None) -> dict:
+        h, s = self.rssm.initial(batch, device)
+        return {"h": h, "s": s}
+
+    def encode_step(self, state: dict, prop, depth, prev_action):
+        assert prev_action is not None and prev_action.shape[-1] == ACTION_DIM, "the Dreamer baseline needs a_{t-1}"
+        h, s, _, _ = self.rssm.obs_step(state["h"], state["s"], prev_action, self._embed(prop, depth), sample=False)
+        return torch.cat([s, h], -1), {"h": h, "s": s}
+
+
+class FrameVAE(nn.Module):
+    kind = "vae"
+    can_imagine = False
+
+    def __init__(self, cfg: WorldModelConfig):
+        super().__init__()
+        self.cfg = rc = cfg.rssm()
+        self.encoder = ConvEncoder(rc.channels, cfg.depth_shape)
+        self.head = mlp(self.encoder.out_dim, 2 * rc.stoch, rc.hidden, 1)
+        self.decoder = ConvDecoder(rc.stoch, self.encoder)
+
+    @property
+    def feature_dim(self) -> int:
+        return PROP_DIM + self.cfg.stoch
+
+    def _posterior(self, depth):
+        return gaussian_params(self.head(self.encoder(depth)), self.cfg.min_std)
+
+    def forward(self, batch: Batch):
+        mean, std = self._posterior(batch.depth)
+        s = mean + std * torch.randn_like(std)
+        rec = masked_mean(pixel_sq_error(self.decoder(s), batch.depth), batch.mask)
+        raw = kl_diag(mean, std, torch.zeros_like(mean), torch.ones_like(std))
+        kl = masked_mean(raw, batch.mask)
+        loss = rec + self.cfg.beta * masked_mean(raw.clamp_min(self.cfg.free_nats), batch.mask)
+        n_pix = batch.depth.shape[-1] * batch.depth.shape[-2]
+        return loss, {"depth_rec": rec, "depth_mse": rec / n_pix, "kl": kl, "loss": loss}
+
+    @torch.no_grad()
+    def reconstruct(self, batch: Batch) -> dict:
+        return {"depth": self.decoder(self._posterior(batch.depth)[0]), "prop": None}
+
+    def imagine(self, batch: Batch, context: int, horizon: int) -> dict:
+        raise ValueError("the per-frame VAE has no temporal model: it cannot imagine (use dwmp or dreamer)")
+
+    def initial_state(self, batch: int, device=None) -> dict:
+        return {}
+
+    def encode_step(self, state: dict, prop, depth, prev_action=None):
+        assert prop.shape[-1] == PROP_DIM, f"proprioception {tuple(prop.shape)}, expected last dim {PROP_DIM}"
+        return torch.cat([prop, self._posterior(depth)[0]], -1), state

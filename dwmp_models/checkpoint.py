@@ -1,0 +1,82 @@
+"""World-model checkpoints: written atomically, self-describing, and refused when they don't fit.
+
+A checkpoint carries the model config, the training config, the normalisation statistics, the
+wire-format signature, the dataset identity, the optimiser and every RNG state (so ``--resume``
+continues to the same result as an uninterrupted run). It is written to a temporary file in the
+same directory, fsynced and renamed over ``last.pt``: a run killed mid-save keeps the previous one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import zipfile
+from pathlib import Path
+
+import torch
+
+from dwmp_data.lerobot_io import read_info
+from dwmp_data.spec import wire_signature
+from dwmp_models.batch import Normalizer
+from dwmp_models.world_model import WorldModelConfig, build_world_model
+
+FORMAT = "dwmp-world-model-v1"
+LAST = "last.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, damaged, or does not fit the data / code it is used with."""
+
+
+def dataset_identity(path: Path, episodes: list[dict]) -> str:
+    """Stable across copies and moves: the dataset's schema, size and episode table."""
+    info = read_info(path)
+    keep = {k: info.get(k) for k in ("total_frames", "total_episodes", "fps", "features")}
+    text = json.dumps([keep, episodes], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def checkpoint_file(path: Path | str) -> Path:
+    path = Path(path)
+    return path / LAST if path.is_dir() else path
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        torch.save(payload, f)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+def load_checkpoint(path: Path | str) -> dict:
+    f = checkpoint_file(path)
+    if not f.exists():
+        raise CheckpointError(f"no checkpoint at {f} (train one with `dwmp pretrain --out {Path(path)}`)")
+    try:
+        ck = torch.load(f, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError) as e:
+        raise CheckpointError(f"{f} is damaged or not a checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+        raise CheckpointError(f"{f} is not a dwmp world-model checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})")
+    cfg = WorldModelConfig.from_dict(ck["model_config"])
+    if ck.get("wire") != wire_signature(cfg.depth_shape):
+        raise CheckpointError(f"{f} was trained on another observation wire format "
+                              f"({ck.get('wire')} vs this dwmp's {wire_signature(cfg.depth_shape)}); retrain it")  # fmt: skip
+    return ck
+
+
+def load_world_model(path: Path | str, device: str = "cpu"):
+    """(model in eval mode, normaliser, checkpoint dict)."""
+    ck = load_checkpoint(path)
+    model = build_world_model(WorldModelConfig.from_dict(ck["model_config"]))
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{checkpoint_file(path)}: weights do not match its config ({str(e).splitlines()[0][:200]})") from None
+    return model.to(device).eval(), Normalizer.from_dict(ck["normalizer"]), ck

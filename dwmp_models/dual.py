@@ -1,0 +1,84 @@
+"""The dual world model: Koopman dynamics + DepthDreamer, and the fused policy input.
+
+    L_world = L_koopman + alpha_vis * L_rssm                                   (Eq. world_loss)
+    h_t = GRU(h_{t-1}, [s_{t-1}, z^prop_{t-1}])   (the Koopman latent is the RSSM's action signal,
+                                                   Eq. vis_rec_conditioned)
+    x_t = [z^prop_t, z^vis_t]                                                  (Eq. policy_input)
+with z^prop_t = phi(o^prop_t) and z^vis_t = [s_t, h_t] (the posterior's stochastic state, its mean
+at control time, and the recurrent state: DreamerV3's model state).
+
+By default the visual loss does not reach the Koopman encoder (its latent is defined by its own
+linear-prediction objective); ``koopman_grad_from_vis`` lets it.
+
+Open-loop imagination observes ``context`` steps, then advances the Koopman latent with K alone
+and rolls the RSSM prior with it: no observation of either modality enters after the context.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dwmp_models.batch import Batch
+from dwmp_models.depth_dreamer import DepthDreamer, shift_actions
+from dwmp_models.koopman import KoopmanModel
+from dwmp_models.world_model import WorldModelConfig
+
+
+class DualWorldModel(nn.Module):
+    kind = "dwmp"
+    can_imagine = True
+
+    def __init__(self, cfg: WorldModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.koopman = KoopmanModel(cfg.koopman())
+        self.visual = DepthDreamer(cfg.rssm(), action_dim=cfg.latent_dim, depth_shape=cfg.depth_shape)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.koopman.latent_dim + self.visual.rssm.feature_dim
+
+    def _action_signal(self, z: torch.Tensor) -> torch.Tensor:
+        return z if self.cfg.koopman_grad_from_vis else z.detach()
+
+    def forward(self, batch: Batch):
+        lk, terms, z = self.koopman.loss(batch.prop, batch.mask)
+        lv, vterms, _ = self.visual.loss(batch.depth, batch.reward, batch.mask, shift_actions(self._action_signal(z)))
+        terms.update(vterms)
+        loss = lk + self.cfg.alpha_vis * lv
+        terms.update(koopman=lk, rssm=lv, loss=loss)
+        return loss, terms
+
+    @torch.no_grad()
+    def reconstruct(self, batch: Batch) -> dict:
+        z = self.koopman.encode(batch.prop)
+        st = self.visual.rssm.observe(self.visual.encoder(batch.depth), shift_actions(z), sample=False)
+        return {"depth": self.visual.decoder(DepthDreamer.features(st)), "prop": self.koopman.decode(z)}
+
+    @torch.no_grad()
+    def imagine(self, batch: Batch, context: int, horizon: int) -> dict:
+        """Posterior over steps [0, context), then ``horizon`` prior steps driven by K^k z^prop."""
+        assert 1 <= context <= batch.shape[1], f"context {context} vs window {batch.shape}"
+        ctx = batch.slice(0, context)
+        z = self.koopman.encode(ctx.prop)
+        st = self.visual.rssm.observe(self.visual.encoder(ctx.depth), shift_actions(z), sample=False)
+        zk = [z[:, -1]]  # z^prop_{c-1}: the action signal of the first imagined step
+        for _ in range(horizon - 1):
+            zk.append(self.koopman.advance(zk[-1]))
+        actions = torch.stack(zk, 1)
+        im = self.visual.rssm.imagine(st["h"][:, -1], st["s"][:, -1], actions)
+        z_future = self.koopman.advance(actions)  # z^prop_{c..c+K-1}
+        return {"depth": self.visual.decoder(DepthDreamer.features(im)), "prop": self.koopman.decode(z_future)}
+
+    def initial_state(self, batch: int, device=None) -> dict:
+        h, s = self.visual.rssm.initial(batch, device)
+        return {"h": h, "s": s, "z_prev": torch.zeros(batch, self.koopman.latent_dim, device=device)}
+
+    def encode_step(self, state: dict, prop: torch.Tensor, depth: torch.Tensor, prev_action=None):
+        """One control step: (B, P) proprio and (B, H, W) depth -> x_t (B, feature_dim) and the new state."""
+        z = self.koopman.encode(prop)
+        h, s, post, _ = self.visual.rssm.obs_step(state["h"], state["s"], state["z_prev"],
+                                                   self.visual.encoder(depth), sample=False)  # fmt: skip
+        x = torch.cat([z, s, h], -1)  # Eq. (policy_input): [z_prop, z_vis]
+        return x, {"h": h, "s": s, "z_prev": z}

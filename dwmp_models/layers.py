@@ -1,0 +1,92 @@
+"""Small building blocks shared by every world model: MLPs, the depth conv encoder/decoder,
+diagonal Gaussians and their KL. One home each, so the models read like their equations."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from dwmp_data.spec import DEPTH_SHAPE
+
+
+def mlp(inp: int, out: int, hidden: int, layers: int = 2) -> nn.Sequential:
+    """``layers`` hidden layers of Linear-LayerNorm-SiLU, then a linear head."""
+    mods: list[nn.Module] = []
+    d = inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.SiLU()]
+        d = hidden
+    mods.append(nn.Linear(d, out))
+    return nn.Sequential(*mods)
+
+
+class ConvEncoder(nn.Module):
+    """Depth (N, H, W) in [0, 1] -> embedding (N, E): stride-2 4x4 convs, halving to 4x4."""
+
+    def __init__(self, channels: tuple[int, ...], depth_shape: tuple[int, int] = DEPTH_SHAPE):
+        super().__init__()
+        h, w = depth_shape
+        n = len(channels)
+        if h % (2**n) or w % (2**n):
+            raise ValueError(f"depth {depth_shape} must be divisible by 2^{n} for {n} conv layers")
+        mods, c_in = [], 1
+        for c in channels:
+            mods += [nn.Conv2d(c_in, c, 4, stride=2, padding=1), nn.SiLU()]
+            c_in = c
+        self.net = nn.Sequential(*mods, nn.Flatten())
+        self.depth_shape = tuple(depth_shape)
+        self.out_grid = (channels[-1], h // 2**n, w // 2**n)
+        self.out_dim = math.prod(self.out_grid)
+
+    def forward(self, depth: torch.Tensor) -> torch.Tensor:
+        assert depth.shape[-2:] == self.depth_shape, f"depth {tuple(depth.shape)} vs {self.depth_shape}"
+        lead = depth.shape[:-2]
+        x = self.net(depth.reshape(-1, 1, *self.depth_shape))
+        return x.reshape(*lead, self.out_dim)
+
+
+class ConvDecoder(nn.Module):
+    """Feature (N, F) -> depth (N, H, W) in [0, 1]: the encoder mirrored with transposed convs."""
+
+    def __init__(self, feat_dim: int, encoder: ConvEncoder):
+        super().__init__()
+        c, gh, gw = encoder.out_grid
+        chans = [m.out_channels for m in encoder.net if isinstance(m, nn.Conv2d)]
+        self.grid = (c, gh, gw)
+        self.fc = nn.Linear(feat_dim, c * gh * gw)
+        mods: list[nn.Module] = []
+        for c_in, c_out in zip(chans[::-1], [*chans[::-1][1:], 1]):
+            mods.append(nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1))
+            if c_out != 1:
+                mods.append(nn.SiLU())
+        self.net = nn.Sequential(*mods)
+        self.depth_shape = encoder.depth_shape
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        lead = feat.shape[:-1]
+        x = F.silu(self.fc(feat.reshape(-1, feat.shape[-1]))).reshape(-1, *self.grid)
+        return torch.sigmoid(self.net(x)).reshape(*lead, *self.depth_shape)
+
+
+def gaussian_params(x: torch.Tensor, min_std: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+    """Split a head's output into mean and a positive std (softplus, floored as in Dreamer)."""
+    mean, raw = x.chunk(2, dim=-1)
+    return mean, F.softplus(raw) + min_std
+
+
+def kl_diag(mean_q, std_q, mean_p, std_p) -> torch.Tensor:
+    """KL(q || p) of diagonal Gaussians, summed over the last dim."""
+    var_q, var_p = std_q.square(), std_p.square()
+    kl = torch.log(std_p / std_q) + (var_q + (mean_q - mean_p).square()) / (2 * var_p) - 0.5
+    return kl.sum(-1)
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x`` (B, T, ...) over valid (B, T) steps; trailing dims are averaged first."""
+    assert x.shape[:2] == mask.shape, f"{tuple(x.shape)} vs mask {tuple(mask.shape)}"
+    while x.dim() > 2:
+        x = x.mean(-1)
+    return (x * mask).sum() / mask.sum().clamp_min(1.0)

@@ -1,0 +1,180 @@
+"""World models on real collected windows: shapes, finite losses, open-loop imagination,
+overfitting, checkpoints, resume, DDP and the commands' errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dwmp_data.sampler import FrameStore, WindowSampler
+from dwmp_models.batch import PROP_DIM, WINDOW_KEYS, Batch, Normalizer
+from dwmp_models.evaluate import EvalConfig
+from dwmp_models.checkpoint import CheckpointError, load_checkpoint, load_world_model, save_checkpoint
+from dwmp_models.pretrain import PretrainConfig, pretrain
+from dwmp_models.world_model import MODEL_KINDS, WorldModelConfig, build_world_model
+
+SMALL = dict(latent_dim=4, deter_dim=32, hidden=32, channels=(4, 8, 8, 8))
+TRAIN = dict(batch=4, seq_len=12, val_every=3, ckpt_every=3, log_every=1, val_fraction=0.5)
+EVAL = EvalConfig(context=4, horizon=8, windows=4, val_fraction=0.5)
+
+
+@pytest.fixture(scope="module")
+def store(tiny_dataset):
+    return FrameStore.open(tiny_dataset)
+
+
+@pytest.fixture(scope="module")
+def windows(store):
+    s = WindowSampler(store, seq_len=12, keys=WINDOW_KEYS, part="all", seed=0)
+    return s, Normalizer.fit(store, s.episodes)
+
+
+def test_normalizer_standardises_real_proprioception(windows):
+    s, norm = windows
+    b = Batch.from_windows(s.sample(64), norm)
+    assert b.prop.shape == (64, 12, PROP_DIM) and b.depth.shape == (64, 12, 64, 64)
+    assert abs(float(b.prop.mean())) < 0.3 and 0.3 < float(b.prop.std()) < 1.5
+    assert 0.0 <= float(b.depth.min()) and float(b.depth.max()) <= 1.0
+
+
+@pytest.mark.parametrize("kind", MODEL_KINDS)
+def test_every_model_trains_on_real_windows_and_encodes_step_by_step(kind, windows):
+    torch.manual_seed(0)
+    s, norm = windows
+    model = build_world_model(WorldModelConfig(kind=kind, **SMALL))
+    b = Batch.from_windows(s.sample(4), norm)
+    loss, terms = model(b)
+    assert torch.isfinite(loss) and all(torch.isfinite(v) for v in terms.values())
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+    rec = model.reconstruct(b)
+    assert rec["depth"].shape == b.depth.shape
+    st = model.initial_state(4)
+    for t in range(3):
+        x, st = model.encode_step(st, b.prop[:, t], b.depth[:, t], b.action[:, t - 1] if t else torch.zeros_like(b.action[:, 0]))
+    assert x.shape == (4, model.feature_dim) and torch.isfinite(x).all()
+    with pytest.raises(AssertionError):
+        model.encode_step(model.initial_state(4), b.prop[:, 0, :10], b.depth[:, 0], b.action[:, 0])
+
+
+@pytest.mark.parametrize("kind", ["dwmp", "dreamer"])
+def test_imagination_is_open_loop(kind, windows):
+    """Observations after the context cannot change what the model imagines."""
+    torch.manual_seed(0)
+    s, norm = windows
+    model = build_world_model(WorldModelConfig(kind=kind, **SMALL)).eval()
+    b = Batch.from_windows(s.sample(3), norm)
+    im = model.imagine(b, context=4, horizon=8)
+    assert im["depth"].shape == (3, 8, 64, 64) and im["prop"].shape == (3, 8, PROP_DIM)
+    poked = Batch(b.prop.clone(), b.depth.clone(), b.action, b.reward, b.mask)
+    poked.prop[:, 4:] += 5.0
+    poked.depth[:, 4:] = 1.0 - poked.depth[:, 4:]
+    im2 = model.imagine(poked, context=4, horizon=8)
+    assert torch.equal(im["depth"], im2["depth"]) and torch.equal(im["prop"], im2["prop"])
+    poked.depth[:, 3] = 0.0  # ...while the context does
+    assert not torch.equal(model.imagine(poked, context=4, horizon=8)["depth"], im["depth"])
+
+
+def test_depth_dreamer_overfits_a_tiny_depth_dataset(windows):
+    torch.manual_seed(0)
+    s, norm = windows
+    b = Batch.from_windows(s.windows(np.arange(0, len(s), len(s) // 4)[:4]), norm)
+    model = build_world_model(WorldModelConfig(kind="dwmp", latent_dim=4, deter_dim=32, hidden=32))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        _, terms = model(b)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+        first = first or float(terms["depth_mse"].detach())
+    final = float((model.reconstruct(b)["depth"] - b.depth).square().mean())
+    print(f"depth MSE {first:.4f} -> {final:.4f}")
+    assert final < 0.15 * first, f"depth MSE {first:.4f} -> {final:.4f}"
+
+
+def _run(dataset, out, steps, resume=False, kind="dwmp", **over):
+    cfg = PretrainConfig(steps=steps, **{**TRAIN, **over})
+    return pretrain(dataset, out, WorldModelConfig(kind=kind, **SMALL), cfg, EVAL, resume=resume, log=lambda *_: None)
+
+
+def test_resume_reproduces_an_uninterrupted_run(tiny_dataset, tmp_path):
+    _run(tiny_dataset, tmp_path / "straight", 6)
+    _run(tiny_dataset, tmp_path / "split", 3)
+    summary = _run(tiny_dataset, tmp_path / "split", 6, resume=True)
+    assert summary["step"] == 6
+    a, b = load_checkpoint(tmp_path / "straight"), load_checkpoint(tmp_path / "split")
+    assert a["step"] == b["step"] == 6
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    rows = (tmp_path / "split" / "metrics.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == [str(i) for i in range(1, 7)]
+    val = (tmp_path / "split" / "val.jsonl").read_text()
+    assert '"seen"' in val and "koopman_mse@1" in val
+
+
+def test_checkpoint_round_trip_and_refusals(tiny_dataset, tmp_path):
+    run = tmp_path / "run"
+    _run(tiny_dataset, run, 3)
+    model, norm, ck = load_world_model(run)
+    fresh = build_world_model(WorldModelConfig.from_dict(ck["model_config"]))
+    fresh.load_state_dict(ck["model"])
+    s = WindowSampler(FrameStore.open(tiny_dataset), seq_len=12, keys=WINDOW_KEYS, part="all", seed=1)
+    b = Batch.from_windows(s.sample(2), norm)
+    assert torch.equal(model.reconstruct(b)["depth"], fresh.eval().reconstruct(b)["depth"])
+    with pytest.raises(FileExistsError, match="--resume"):
+        _run(tiny_dataset, run, 6)
+    with pytest.raises(CheckpointError, match="model settings differ"):
+        pretrain(tiny_dataset, run, WorldModelConfig(latent_dim=5), PretrainConfig(steps=6, **TRAIN), resume=True, log=print)
+    with pytest.raises(CheckpointError, match="training settings differ"):
+        _run(tiny_dataset, run, 6, resume=True, lr=1e-2)
+    bad = dict(ck, wire="0000")
+    save_checkpoint(tmp_path / "wire.pt", bad)
+    with pytest.raises(CheckpointError, match="wire format"):
+        load_world_model(tmp_path / "wire.pt")
+    data = (run / "last.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="damaged"):
+        load_world_model(tmp_path / "cut.pt")
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], capture_output=True, text=True,
+                          timeout=600, **kw)  # fmt: skip
+
+
+def test_pretrain_and_eval_wm_commands(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    small = ["--latent-dim", 4, "--deter-dim", 32, "--hidden", 32, "--channels", "4,8,8,8", "--batch", 4, "--seq-len", 12,
+             "--val-windows", 4]
+    r = _cli("pretrain", "--dataset", tiny_dataset, "--out", out, "--model", "dreamer", "--steps", 2, *small)
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = _cli("eval-wm", "--checkpoint", out, "--dataset", tiny_dataset, "--windows", 4, "--json", tmp_path / "m.json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "openloop_mse@16" in (tmp_path / "m.json").read_text()
+    r = _cli("pretrain", "--dataset", tiny_dataset, "--out", tmp_path / "x", "--model", "transformer")
+    assert r.returncode == 2 and "unknown model" in r.stderr
+    r = _cli("eval-wm", "--checkpoint", tmp_path / "nothing", "--dataset", tiny_dataset)
+    assert r.returncode == 2 and "no checkpoint" in r.stderr
+    r = _cli("pretrain", "--dataset", tmp_path / "nodata", "--out", tmp_path / "y")
+    assert r.returncode == 2 and "not a LeRobot dataset" in r.stderr
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_ddp_under_torchrun_with_two_cpu_processes(tiny_dataset, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "cli.main",
+           "pretrain", "--dataset", str(tiny_dataset), "--out", str(out), "--steps", "3", "--latent-dim", "4",
+           "--deter-dim", "32", "--hidden", "32", "--channels", "4,8,8,8", "--batch", "2", "--seq-len", "8", "--val-windows", "2"]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, cwd=Path(__file__).parents[1])
+    assert r.returncode == 0, r.stderr[-3000:]
+    ck = load_checkpoint(out)
+    assert ck["step"] == 3 and len(ck["rng"]) == 2
+    assert ck["rng"][0]["numpy"] != ck["rng"][1]["numpy"]  # each rank drew its own windows
