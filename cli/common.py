@@ -9,6 +9,7 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.text import Text
 
 from dwmp_data.assets import AssetError
 from dwmp_data.lerobot_io import DatasetError
@@ -29,7 +30,7 @@ def friendly(fn):
         try:
             return fn(*args, **kwargs)
         except USER_ERRORS as e:
-            console.print(f"[bold red]error:[/] {e}", highlight=False)
+            console.print(Text.assemble(("error:", "bold red"), " ", str(e)), highlight=False)  # no markup in e
             raise typer.Exit(2) from None
 
     return wrapper
