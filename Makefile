@@ -33,6 +33,7 @@ assets: install
 	$(BIN)/dwmp assets
 
 DEMO_DATASET := datasets/local/demo_teacher
+DEMO_RUN := runs/demo_wm
 
 demo: assets
 	$(BIN)/dwmp eval --policy teacher --scenes ceil,bar,narrow,mbar,mceilbar --split seen --episodes 3 --seed 0 --json out/demo/eval_seen.json
@@ -41,6 +42,11 @@ demo: assets
 	  --root datasets --repo-id local/demo_teacher --workers 2 $$( [ -d $(DEMO_DATASET) ] && echo --resume )
 	$(BIN)/dwmp dataset validate $(DEMO_DATASET)
 	$(BIN)/dwmp dataset info $(DEMO_DATASET)
+	$(BIN)/dwmp pretrain --dataset $(DEMO_DATASET) --out $(DEMO_RUN) --model dwmp --steps 150 --batch 8 --seq-len 24 \
+	  --val-every 150 --ckpt-every 50 --val-windows 16 $$( [ -f $(DEMO_RUN)/last.pt ] && echo --resume )
+	$(BIN)/dwmp eval-wm --checkpoint $(DEMO_RUN) --dataset $(DEMO_DATASET) --windows 32 --json out/demo/eval_wm.json
+	$(BIN)/dwmp inspect episode --dataset $(DEMO_DATASET) --episode 0 --checkpoint $(DEMO_RUN) --save out/demo/inspect_episode0.rrd
+	@echo "open the inspection with: $(BIN)/rerun out/demo/inspect_episode0.rrd   (or: dwmp inspect episode ... --serve)"
 
 test: assets
 	$(BIN)/python -m pytest -q
@@ -50,6 +56,9 @@ bench: assets
 	$(BIN)/python benchmarks/teacher_eval.py
 	$(BIN)/python benchmarks/collect_speed.py
 	$(BIN)/python benchmarks/sampler_speed.py
+	$(BIN)/python benchmarks/world_model_speed.py --dataset $(DEMO_DATASET)
+	$(BIN)/python benchmarks/mcap_import_speed.py
+	$(BIN)/python benchmarks/inspect_speed.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache out
+	rm -rf $(VENV) .pytest_cache out runs/demo_wm

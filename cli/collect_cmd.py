@@ -37,8 +37,9 @@ def collect_command(
 ) -> None:  # fmt: skip
     """Collect episodes in simulation and write them as a LeRobot v3 dataset.
 
-    Interrupt with Ctrl-C at any time: finished episodes are kept and --resume continues. A run
-    killed outright rolls back to its last checkpoint (at most --checkpoint-s of work is lost).
+    Interrupt with Ctrl-C at any time: the episode in progress is finished and kept, then the
+    dataset is finalized and --resume continues. A run killed outright rolls back to its last
+    checkpoint (at most --checkpoint-s of work is lost).
     """
     families = parse_families(scenes)
     plan = CollectPlan(tuple(families), split, seed, difficulty)

@@ -8,6 +8,7 @@ from cli.assets_cmd import assets_command
 from cli.collect_cmd import collect_command
 from cli.dataset_cmd import app as dataset_app
 from cli.eval_cmd import eval_command
+from cli.inspect_cmd import app as inspect_app
 from cli.mcap_cmd import export_mcap_command, import_mcap_command
 from cli.pretrain_cmd import eval_wm_command, pretrain_command
 from cli.scene_cmd import scene_command
@@ -28,6 +29,7 @@ app.command("export-mcap")(export_mcap_command)
 app.command("pretrain")(pretrain_command)
 app.command("eval-wm")(eval_wm_command)
 app.add_typer(dataset_app, name="dataset")
+app.add_typer(inspect_app, name="inspect")
 
 
 if __name__ == "__main__":

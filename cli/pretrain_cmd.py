@@ -28,6 +28,7 @@ def pretrain_command(
     deter_dim: int = typer.Option(128, min=1, help="GRU recurrent state size."),
     hidden: int = typer.Option(128, min=8, help="Width of every MLP."),
     channels: str = typer.Option("8,16,32,64", help="Conv encoder widths, one stride-2 layer each."),
+    koopman_layers: int = typer.Option(1, min=1, help="Hidden layers of the Koopman encoder phi and decoder psi."),
     pred_horizon: int = typer.Option(8, min=0, help="H of the multi-step Koopman term K^h (0: the paper's one-step loss only)."),
     alpha_vis: float = typer.Option(1.0, min=0.0, help="alpha_vis in L_world = L_koopman + alpha_vis * L_rssm."),
     beta: float = typer.Option(1.0, min=0.0, help="KL weight beta."),
@@ -59,7 +60,7 @@ def pretrain_command(
 
     chans = tuple(int(c) for c in channels.split(","))
     mcfg = WorldModelConfig(kind=model, latent_dim=latent_dim, deter_dim=deter_dim, hidden=hidden, channels=chans,
-                            pred_horizon=pred_horizon, alpha_vis=alpha_vis, beta=beta, free_nats=free_nats,
+                            koopman_layers=koopman_layers, pred_horizon=pred_horizon, alpha_vis=alpha_vis, beta=beta, free_nats=free_nats,
                             kl_balance=kl_balance)  # fmt: skip
     tcfg = PretrainConfig(steps=steps, batch=batch, seq_len=seq_len, lr=lr, seed=seed, val_every=val_every,
                           ckpt_every=ckpt_every, log_every=log_every, splits=_csv(splits), families=_csv(families),

@@ -140,10 +140,6 @@ def pending_items(plan: CollectPlan, episodes: int, existing: list[dict], policy
     return [plan.item(i) for i in range(episodes) if i not in done]
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def collect_to_dataset(plan: CollectPlan, episodes: int, policy_factory: Callable[[], Policy], env_cfg: EnvConfig,
                        workers: int, path, repo_id: str, resume: bool = False, phase: str = "teacher",
                        checkpoint_s: float = 10.0, on_episode=None, on_start=None, log=print) -> CollectResult:  # fmt: skip
@@ -151,10 +147,10 @@ def collect_to_dataset(plan: CollectPlan, episodes: int, policy_factory: Callabl
 
     Ctrl-C or SIGTERM stop cleanly: every finished episode is finalized and ``--resume`` continues.
     """
-    import signal
     from pathlib import Path
 
     from dwmp_data.lerobot_io import EpisodeWriter, episode_table
+    from dwmp_data.signals import StopRequest
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -172,18 +168,17 @@ def collect_to_dataset(plan: CollectPlan, episodes: int, policy_factory: Callabl
     if on_start is not None:
         on_start(skipped)
     written = frames = 0
-    interrupted = False
-    prev = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        for ep in run_plan(items, policy_factory, env_cfg, workers, phase):
-            writer.write(ep)
-            written += 1
-            frames += len(ep)
-            if on_episode is not None:
-                on_episode(ep)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        signal.signal(signal.SIGTERM, prev)
-        writer.close()
+    with StopRequest(on_request=lambda: log("stopping after the episode being simulated; it will be kept")) as stop:
+        try:
+            for ep in run_plan(items, policy_factory, env_cfg, workers, phase):
+                writer.write(ep)
+                written += 1
+                frames += len(ep)
+                if on_episode is not None:
+                    on_episode(ep)
+                if stop.requested:
+                    break
+        finally:
+            writer.close()
+    interrupted = stop.requested and written < len(items)
     return CollectResult(written, skipped, frames, interrupted, writer.stats.write_s)

@@ -14,7 +14,8 @@ code. Measured choices (lerobot 0.6.1, see benchmarks/RESULTS.md):
 - Durability: lerobot's parquet files get their footers only at ``finalize()``, so a process
   killed mid-write leaves an unreadable dataset. The writer therefore *checkpoints* (finalize +
   resume) every ``checkpoint_s`` seconds and records the checkpoint's file list; ``recover()``
-  rolls a killed dataset back to its last checkpoint. Ctrl-C / SIGTERM finalize at once.
+  rolls a killed dataset back to its last checkpoint. Ctrl-C / SIGTERM never interrupt a write:
+  collection stops after the episode in progress and finalizes (``dwmp_data.signals``).
 - lerobot embeds image bytes with a per-row ``datasets.map`` (~1 ms per frame, more than the
   physics); :func:`batched_image_embedding` runs the same ``embed_table_storage`` per batch
   instead. The data and schema written are identical (tested); only the ``datasets`` cache
@@ -27,6 +28,7 @@ import contextlib
 import json
 import os
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -126,6 +128,34 @@ def check_schema(path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE) -> None
                            "Use another --root/--repo-id; nothing was changed.")  # fmt: skip
 
 
+#: The features one episode is read with (``sampler.read_dataset_episode``).
+EPISODE_KEYS = ("observation.state", "observation.target", DEPTH_KEY, "observation.privileged", "action",
+                "next.reward", "next.done", "next.success")  # fmt: skip
+
+
+def depth_shape_of(info: dict) -> tuple[int, int] | None:
+    """(H, W) of a dataset's depth feature, or None when it has none."""
+    feat = info.get("features", {}).get(DEPTH_KEY)
+    return (int(feat["shape"][0]), int(feat["shape"][1])) if feat else None
+
+
+def check_features(path: Path, keys: tuple[str, ...] = EPISODE_KEYS, depth_shape: tuple[int, int] | None = None) -> None:
+    """Raise DatasetError if ``path`` lacks one of ``keys`` or stores one in another layout (dtype,
+    shape, slot names) than this dwmp's wire format. ``depth_shape`` None accepts any depth size."""
+    info = read_info(path)
+    feats = info.get("features", {})
+    missing = [k for k in keys if k not in feats]
+    if missing:
+        raise DatasetError(f"{path} lacks the feature(s) {missing}; it has {sorted(feats)}")
+    have = _schema_signature({k: feats[k] for k in keys})
+    want = _schema_signature(dataset_features(depth_shape or depth_shape_of(info) or DEPTH_SHAPE))
+    diffs = [k for k in keys if have[k] != want[k]]
+    if diffs:
+        k = diffs[0]
+        raise DatasetError(f"{path} stores {', '.join(diffs)} in another wire format than this dwmp "
+                           f"({k}: have {have[k]}, want {want[k]})")  # fmt: skip
+
+
 # ---------------------------------------------------------------- lerobot performance fix
 @contextlib.contextmanager
 def batched_image_embedding(batch_size: int = 1024):
@@ -148,6 +178,67 @@ def batched_image_embedding(batch_size: int = 1024):
     finally:
         writer_mod.embed_images = stock
 
+
+
+class _TiffTemplate:
+    """lerobot writes each depth frame with PIL as an uncompressed TIFF (~0.4-1 ms of Python per
+    frame). For a fixed shape and dtype that file is a constant header followed by the raw pixels,
+    so the same bytes are written from a template learned from PIL itself (and verified against it
+    on a probe frame; any other image falls back to the stock writer)."""
+
+    def __init__(self, stock):
+        self.stock = stock
+        self.templates: dict[tuple, tuple[bytes, bytes] | None] = {}
+
+    def _learn(self, shape: tuple, dtype) -> tuple[bytes, bytes] | None:
+        import tempfile
+
+        probe = (np.arange(int(np.prod(shape))) % 65521).astype(dtype).reshape(shape)
+        with tempfile.TemporaryDirectory() as d:
+            f = Path(d) / "probe.tiff"
+            self.stock(probe, f)
+            data = f.read_bytes()
+        raw = probe.tobytes()
+        i = data.find(raw)
+        if i < 0 or data.count(raw) != 1:
+            return None
+        return data[:i], data[i + len(raw):]
+
+    def __call__(self, image, fpath, compress_level: int = 1):
+        fpath = Path(fpath)
+        if not (isinstance(image, np.ndarray) and image.dtype == np.uint16 and fpath.suffix in (".tif", ".tiff")
+                and sys.byteorder == "little"):  # fmt: skip
+            return self.stock(image, fpath, compress_level=compress_level)
+        key = (image.shape, image.dtype.str)
+        if key not in self.templates:
+            self.templates[key] = self._learn(image.shape, image.dtype)
+        tpl = self.templates[key]
+        if tpl is None:
+            return self.stock(image, fpath, compress_level=compress_level)
+        fpath.parent.mkdir(parents=True, exist_ok=True)
+        with open(fpath, "wb") as f:
+            f.write(tpl[0] + np.ascontiguousarray(image).tobytes() + tpl[1])
+
+
+_TIFF: _TiffTemplate | None = None
+
+
+@contextlib.contextmanager
+def lerobot_fast_paths():
+    """Both fixes around one episode's writing: batched image embedding and template TIFFs. The
+    files, data and schema written are the same as stock lerobot's (tested)."""
+    global _TIFF
+    import lerobot.datasets.dataset_writer as writer_mod
+
+    stock = writer_mod.write_image
+    if _TIFF is None or _TIFF.stock is not stock:
+        _TIFF = _TiffTemplate(stock)
+    writer_mod.write_image = _TIFF
+    try:
+        with batched_image_embedding():
+            yield
+    finally:
+        writer_mod.write_image = stock
 
 # ---------------------------------------------------------------- checkpoints
 _SNAPSHOT = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
@@ -285,7 +376,7 @@ class EpisodeWriter:
         task = f"{m.family}: reach the target"
         depth = ep.depth_mm[..., None]
         reward, done, success = ep.reward[:, None], ep.done[:, None], ep.success[:, None]
-        with batched_image_embedding():
+        with lerobot_fast_paths():
             for t in range(len(ep)):
                 self.ds.add_frame({
                     "observation.state": ep.state[t], "observation.target": ep.target[t], DEPTH_KEY: depth[t],

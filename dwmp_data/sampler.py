@@ -27,7 +27,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dwmp_data.assets import dwmp_home
-from dwmp_data.lerobot_io import DEPTH_KEY, DatasetError, column_numpy, data_files, episode_table, read_info
+from dwmp_data.episodes import EpisodeData, EpisodeMeta
+from dwmp_data.lerobot_io import (DEPTH_KEY, EPISODE_KEYS, DatasetError, check_features, column_numpy, data_files,
+                                  episode_meta_of, episode_table, read_info)  # fmt: skip
 
 CACHE_VERSION = 1
 NUMERIC_KEYS = ("observation.state", "observation.target", "observation.privileged", "action",
@@ -120,6 +122,44 @@ class FrameStore:
             build_cache(path, cdir, log)
         arrays = {p.stem: np.load(p, mmap_mode="r") for p in sorted(cdir.glob("*.npy"))}
         return cls(path, arrays, json.loads((cdir / "episodes.json").read_text()), int(info["fps"]))
+
+
+def _index_ranges(indices: list[int]) -> str:
+    """``0..3`` for contiguous indices, else ``0..2, 5, 7..9``."""
+    parts, start = [], None
+    for i, k in enumerate(indices):
+        if start is None:
+            start = k
+        if i + 1 == len(indices) or indices[i + 1] != k + 1:
+            parts.append(str(start) if start == k else f"{start}..{k}")
+            start = None
+    return ", ".join(parts)
+
+
+def read_dataset_episode(path: Path | str, episode: int, cache_dir: Path | None = None, log=None) -> EpisodeData:
+    """One episode of a dwmp dataset, through the frame cache (built once per dataset).
+
+    Raises DatasetError (before decoding anything) when the dataset lacks a feature an episode
+    is read with or stores one in another wire format, and names the valid range for a bad index.
+    """
+    check_features(Path(path))
+    store = FrameStore.open(path, Path(cache_dir) if cache_dir else None, log=log)
+    rows = {r["episode_index"]: r for r in store.episodes}
+    if episode not in rows:
+        have = f"episodes {_index_ranges(sorted(rows))}" if rows else "no episodes"
+        raise DatasetError(f"{path} has no episode {episode} (it holds {have})")
+    row = rows[episode]
+    sl = slice(row["from"], row["to"])
+    a = {k: store.arrays[k][sl] for k in EPISODE_KEYS}
+    reward = np.array(a["next.reward"], np.float32).reshape(-1)
+    meta = EpisodeMeta(**{**dict.fromkeys(EpisodeMeta.__dataclass_fields__), **episode_meta_of(row),
+                          "scene": "", "length": len(reward), "episode_return": float(reward.sum())})  # fmt: skip
+    return EpisodeData(  # copies: writable, and independent of the cache's memory maps
+        state=np.array(a["observation.state"]), target=np.array(a["observation.target"]),
+        depth_mm=np.array(a[DEPTH_KEY]), action=np.array(a["action"]), reward=reward,
+        done=np.array(a["next.done"], bool).reshape(-1), success=np.array(a["next.success"], bool).reshape(-1),
+        privileged=np.array(a["observation.privileged"]), meta=meta,
+    )  # fmt: skip
 
 
 def episode_key(row: dict) -> int:

@@ -56,22 +56,35 @@ class DreamerRSSM(nn.Module):
                       "reward": rew, "kl": kl, "loss": loss}  # fmt: skip
 
     @torch.no_grad()
-    def reconstruct(self, batch: Batch) -> dict:
+    def posterior(self, batch: Batch) -> dict:
+        """The model state after observing each step: h, s (posterior mean), (B, T, ...)."""
         st = self.rssm.observe(self._embed(batch.prop, batch.depth), shift_actions(batch.action), sample=False)
-        feat = DepthDreamer.features(st)
+        return {"h": st["h"], "s": st["s"]}
+
+    @torch.no_grad()
+    def rollout(self, start: dict, horizon: int, actions: torch.Tensor | None = None) -> dict:
+        """Prior only from ``start`` (B, ...), fed the logged actions (B, horizon, A) = a_t .. a_{t+K-1}."""
+        assert actions is not None and actions.shape[1:] == (horizon, ACTION_DIM), "the Dreamer baseline imagines with the logged actions"
+        im = self.rssm.imagine(start["h"], start["s"], actions)
+        return {"h": im["h"], "s": im["s"]}
+
+    @torch.no_grad()
+    def decode(self, state: dict) -> dict:
+        feat = DepthDreamer.features(state)
         return {"depth": self.depth_dec(feat), "prop": self.prop_dec(feat)}
+
+    @torch.no_grad()
+    def reconstruct(self, batch: Batch) -> dict:
+        return self.decode(self.posterior(batch))
 
     @torch.no_grad()
     def imagine(self, batch: Batch, context: int, horizon: int) -> dict:
         """Posterior over [0, context), then the prior fed the logged actions a_{c-1 .. c+K-2}."""
         B, T = batch.shape
         assert 1 <= context and context + horizon - 1 <= T, f"context {context} + horizon {horizon} vs window {T}"
-        ctx = batch.slice(0, context)
-        st = self.rssm.observe(self._embed(ctx.prop, ctx.depth), shift_actions(ctx.action), sample=False)
+        post = self.posterior(batch.slice(0, context))
         acts = batch.action[:, context - 1 : context - 1 + horizon]
-        im = self.rssm.imagine(st["h"][:, -1], st["s"][:, -1], acts)
-        feat = DepthDreamer.features(im)
-        return {"depth": self.depth_dec(feat), "prop": self.prop_dec(feat)}
+        return self.decode(self.rollout({k: v[:, -1] for k, v in post.items()}, horizon, acts))
 
     def initial_state(self, batch: int, device=None) -> dict:
         h, s = self.rssm.initial(batch, device)

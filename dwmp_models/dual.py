@@ -51,25 +51,38 @@ class DualWorldModel(nn.Module):
         return loss, terms
 
     @torch.no_grad()
-    def reconstruct(self, batch: Batch) -> dict:
+    def posterior(self, batch: Batch) -> dict:
+        """The model state after observing each step: h, s (posterior mean) and z = phi(o^prop), (B, T, ...)."""
         z = self.koopman.encode(batch.prop)
         st = self.visual.rssm.observe(self.visual.encoder(batch.depth), shift_actions(z), sample=False)
-        return {"depth": self.visual.decoder(DepthDreamer.features(st)), "prop": self.koopman.decode(z)}
+        return {"h": st["h"], "s": st["s"], "z": z}
+
+    @torch.no_grad()
+    def rollout(self, start: dict, horizon: int, actions: torch.Tensor | None = None) -> dict:
+        """Prior only, ``horizon`` steps from the states ``start`` (B, ...) with the Koopman latent
+        advanced by K: the step after z_t is driven by z_t, then K z_t, ... (``actions`` unused)."""
+        zk = [start["z"]]  # z^prop_t: the action signal of the first imagined step
+        for _ in range(horizon - 1):
+            zk.append(self.koopman.advance(zk[-1]))
+        signal = torch.stack(zk, 1)
+        im = self.visual.rssm.imagine(start["h"], start["s"], signal)
+        return {"h": im["h"], "s": im["s"], "z": self.koopman.advance(signal)}  # z^prop_{t+1..t+K}
+
+    @torch.no_grad()
+    def decode(self, state: dict) -> dict:
+        """Depth from [s, h] and proprioception psi(z), for states of any leading shape."""
+        return {"depth": self.visual.decoder(DepthDreamer.features(state)), "prop": self.koopman.decode(state["z"])}
+
+    @torch.no_grad()
+    def reconstruct(self, batch: Batch) -> dict:
+        return self.decode(self.posterior(batch))
 
     @torch.no_grad()
     def imagine(self, batch: Batch, context: int, horizon: int) -> dict:
         """Posterior over steps [0, context), then ``horizon`` prior steps driven by K^k z^prop."""
         assert 1 <= context <= batch.shape[1], f"context {context} vs window {batch.shape}"
-        ctx = batch.slice(0, context)
-        z = self.koopman.encode(ctx.prop)
-        st = self.visual.rssm.observe(self.visual.encoder(ctx.depth), shift_actions(z), sample=False)
-        zk = [z[:, -1]]  # z^prop_{c-1}: the action signal of the first imagined step
-        for _ in range(horizon - 1):
-            zk.append(self.koopman.advance(zk[-1]))
-        actions = torch.stack(zk, 1)
-        im = self.visual.rssm.imagine(st["h"][:, -1], st["s"][:, -1], actions)
-        z_future = self.koopman.advance(actions)  # z^prop_{c..c+K-1}
-        return {"depth": self.visual.decoder(DepthDreamer.features(im)), "prop": self.koopman.decode(z_future)}
+        post = self.posterior(batch.slice(0, context))
+        return self.decode(self.rollout({k: v[:, -1] for k, v in post.items()}, horizon))
 
     def initial_state(self, batch: int, device=None) -> dict:
         h, s = self.visual.rssm.initial(batch, device)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import signal
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import torch
 
 from dwmp_data.sampler import FrameStore, WindowFilter, WindowSampler
+from dwmp_data.signals import StopRequest
 from dwmp_data.spec import wire_signature
 from dwmp_models.batch import WINDOW_KEYS, Batch, Normalizer
 from dwmp_models.checkpoint import FORMAT, LAST, CheckpointError, dataset_identity, load_checkpoint, save_checkpoint
@@ -59,15 +59,15 @@ class PretrainConfig:
 RESUMABLE = frozenset({"steps", "val_every", "ckpt_every", "log_every", "device"})
 
 
-def _dist():
-    """(rank, world size, initialised here?) from torchrun's environment."""
+def _dist(device: str):
+    """(rank, world size) from torchrun's environment; joins the process group (gloo on CPU)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return 0, 1
     import torch.distributed as dist
 
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() and os.environ.get("DWMP_DEVICE") == "cuda" else "gloo")
+        dist.init_process_group("nccl" if device == "cuda" else "gloo")
     return dist.get_rank(), world
 
 
@@ -100,34 +100,11 @@ def _listify(cfg: PretrainConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
-class _StopRequest:
-    """Ctrl-C / SIGTERM ask the loop to stop at the next step boundary (never mid-update, which
-    would checkpoint a half-applied optimiser step); a second Ctrl-C stops at once."""
-
-    def __init__(self):
-        self.requested = False
-        self._prev = {}
-
-    def __enter__(self):
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            self._prev[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        if self.requested and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def __exit__(self, *exc):
-        for sig, h in self._prev.items():
-            signal.signal(sig, h)
-
-
 def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, cfg: PretrainConfig,
              eval_cfg: EvalConfig | None = None, resume: bool = False, on_log=None, log=print) -> dict:  # fmt: skip
     """Train (or continue) a world model; returns the run summary (also written to summary.json)."""
     dataset, out = Path(dataset), Path(out)
-    rank, world = _dist()
+    rank, world = _dist(cfg.device)
     main = rank == 0
     eval_cfg = eval_cfg or EvalConfig(val_fraction=cfg.val_fraction)
     if cfg.device == "cuda" and not torch.cuda.is_available():
@@ -215,7 +192,7 @@ def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, 
     step, last_val, interrupted = start, {}, False
     t_log, n_log = time.perf_counter(), 0
     window_steps = cfg.batch * cfg.seq_len * world
-    with _StopRequest() as stop:
+    with StopRequest(second_interrupts=True) as stop:
         for step in range(start + 1, cfg.steps + 1):
             batch = Batch.from_windows(sampler.sample(cfg.batch), norm, device)
             loss, terms = net(batch)
@@ -242,7 +219,7 @@ def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, 
                 last_val = validate(step)
             if step % cfg.ckpt_every == 0 or step == cfg.steps:
                 checkpoint(step)
-            elif _stop_everywhere(stop.requested, world):
+            elif _stop_everywhere(stop.requested, world, device):
                 checkpoint(step)
                 interrupted = True
                 if main:
@@ -261,11 +238,11 @@ def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, 
     return summary
 
 
-def _stop_everywhere(local: bool, world: int) -> bool:
+def _stop_everywhere(local: bool, world: int, device) -> bool:
     """Under DDP every rank must stop at the same step (a signal may reach only some)."""
     if world == 1:
         return local
-    flag = torch.tensor([1.0 if local else 0.0])
+    flag = torch.tensor([1.0 if local else 0.0], device=device)
     torch.distributed.all_reduce(flag)
     return bool(flag.item() > 0)
 

@@ -5,6 +5,10 @@ care which one they hold:
     forward(batch) -> (loss, terms)              training loss on windows
     reconstruct(batch) -> {"depth", "prop"}      posterior reconstructions (B, T, ...)
     imagine(batch, context, horizon) -> {...}    open-loop: observe ``context`` steps, then predict
+  and, where ``can_imagine`` (dwmp, dreamer), the pieces imagine is made of:
+    posterior(batch) -> state (B, T, ...)        the model state after observing each step
+    rollout(start, horizon, actions) -> state    prior only from states (B, ...); (B, K, ...) out
+    decode(state) -> {"depth", "prop"}           any leading shape
     initial_state(B); encode_step(state, prop, depth, prev_action) -> (features, state)
     feature_dim                                   size of the policy input x_t
 """
@@ -33,6 +37,7 @@ class WorldModelConfig:
     deter_dim: int = 128
     hidden: int = 128
     channels: tuple[int, ...] = (8, 16, 32, 64)  # conv widths: sized for <= 0.125 ms per control step
+    koopman_layers: int = 1  # hidden layers of phi and psi (one keeps the fused step under Dreamer's)
     pred_horizon: int = 8
     w_pred: float = 1.0
     exp_clip: float = 4.0
@@ -52,7 +57,7 @@ class WorldModelConfig:
 
     def koopman(self) -> KoopmanConfig:
         return KoopmanConfig(input_dim=PROP_DIM, latent_dim=self.latent_dim, hidden=self.hidden,
-                             pred_horizon=self.pred_horizon, w_pred=self.w_pred, exp_clip=self.exp_clip)  # fmt: skip
+                             layers=self.koopman_layers, pred_horizon=self.pred_horizon, w_pred=self.w_pred, exp_clip=self.exp_clip)  # fmt: skip
 
     def rssm(self) -> RSSMConfig:
         return RSSMConfig(stoch=self.latent_dim, deter=self.deter_dim, hidden=self.hidden, channels=tuple(self.channels),

@@ -63,8 +63,8 @@ def test_batched_embedding_writes_the_same_data_as_stock(tmp_path, g1_assets, mo
     item = CollectPlan(("ceil",), "seen", 5).item(0)
     ep = simulate(item, G1ObstacleEnv(EnvConfig()), make_policy("teacher", "0"), "teacher")
     for name in ("fixed", "stock"):
-        if name == "stock":  # lerobot's own per-row embedding
-            monkeypatch.setattr(io_mod, "batched_image_embedding", contextlib.nullcontext)
+        if name == "stock":  # lerobot's own per-row embedding and PIL TIFF writing
+            monkeypatch.setattr(io_mod, "lerobot_fast_paths", contextlib.nullcontext)
         w = io_mod.EpisodeWriter(tmp_path / name, "local/x", log=lambda *_: None)
         w.write(ep)
         w.close()
@@ -78,6 +78,24 @@ def test_batched_embedding_writes_the_same_data_as_stock(tmp_path, g1_assets, mo
 
     assert hf_meta(f) == hf_meta(s)
     assert pq.read_schema(f).remove_metadata().equals(pq.read_schema(s).remove_metadata())
+
+
+def test_template_tiff_is_byte_identical_to_pil(tmp_path):
+    from lerobot.datasets.image_writer import write_image
+
+    from dwmp_data.lerobot_io import _TiffTemplate
+
+    fast = _TiffTemplate(write_image)
+    rng = np.random.default_rng(0)
+    for shape in ((64, 64, 1), (64, 64), (58, 87, 1)):
+        for k in range(3):
+            img = rng.integers(0, 65535, size=shape, dtype=np.uint16)
+            write_image(img, tmp_path / f"stock{k}.tiff")
+            fast(img, tmp_path / f"fast{k}.tiff")
+            assert (tmp_path / f"fast{k}.tiff").read_bytes() == (tmp_path / f"stock{k}.tiff").read_bytes(), shape
+    assert fast.templates and all(t is not None for t in fast.templates.values())
+    fast(np.zeros((4, 4, 3), np.uint8), tmp_path / "rgb.png")  # anything else goes to the stock writer
+    assert (tmp_path / "rgb.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_same_arguments_same_data_with_parallel_workers(tiny_hash, tmp_path):

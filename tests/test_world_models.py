@@ -178,3 +178,47 @@ def test_ddp_under_torchrun_with_two_cpu_processes(tiny_dataset, tmp_path):
     ck = load_checkpoint(out)
     assert ck["step"] == 3 and len(ck["rng"]) == 2
     assert ck["rng"][0]["numpy"] != ck["rng"][1]["numpy"]  # each rank drew its own windows
+
+
+@pytest.mark.slow
+def test_open_loop_imagination_beats_copying_the_last_frame(tmp_path, g1_assets):
+    """On held-out windows of real collected episodes, the prior's open-loop depth prediction is
+    closer to the truth than repeating the last observed frame (several minutes: marked slow)."""
+    from conftest import collect_tiny
+
+    from dwmp_models.evaluate import evaluate
+
+    path = tmp_path / "local" / "tiny"
+    collect_tiny(path, workers=2, episodes=20)
+    run = tmp_path / "run"
+    cfg = PretrainConfig(steps=300, batch=16, seq_len=32, lr=1e-3, val_every=300, ckpt_every=300)
+    pretrain(path, run, WorldModelConfig(kind="dwmp", latent_dim=8), cfg, log=lambda *_: None)
+    model, norm, _ = load_world_model(run)
+    res = evaluate(model, FrameStore.open(path), norm, EvalConfig(context=8, horizon=16, windows=64, part="val"))["all"]
+    for k in (8, 16):
+        assert res[f"openloop_mse@{k}"] < res[f"copy_last_mse@{k}"], res
+
+
+def test_ctrl_c_checkpoints_at_a_step_boundary_and_resume_finishes(tiny_dataset, tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    args = ["pretrain", "--dataset", tiny_dataset, "--out", out, "--steps", 400, "--latent-dim", 4, "--deter-dim", 32,
+            "--hidden", 32, "--channels", "4,8,8,8", "--batch", 2, "--seq-len", 8, "--log-every", 1,
+            "--ckpt-every", 5, "--val-every", 1000, "--val-windows", 2]  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    t0 = time.time()
+    while not (out / "metrics.csv").exists() or len((out / "metrics.csv").read_text().splitlines()) < 12:
+        assert proc.poll() is None and time.time() - t0 < 300, proc.communicate()[1][-2000:]
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "--resume" in err
+    step = load_checkpoint(out)["step"]
+    assert 11 <= step < 400  # the step it stopped at, not the last multiple of --ckpt-every
+    r = _cli(*[a if a != 400 else 14 + step for a in args], "--resume")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert load_checkpoint(out)["step"] == 14 + step

@@ -30,7 +30,6 @@ episode's metadata. ``dwmp import-mcap`` reads these topics back (see tests for 
 from __future__ import annotations
 
 import functools
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,17 +56,15 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap_protobuf.writer import Writer
 
 from dwmp_data.episodes import EpisodeData, EpisodeMeta
-from dwmp_data.lerobot_io import DEPTH_KEY, DatasetError, episode_meta_of
-from dwmp_data.mcap_io import geometry as geo
-from dwmp_data.sim.scenes import PRIMITIVE_KINDS
-from dwmp_data.spec import CONTROL_HZ, JOINT_NAMES, MAX_PRIMITIVES, OBSTACLE_FIELDS, PRIVILEGED, STATE
+from dwmp_data.sampler import read_dataset_episode  # noqa: F401  (re-exported: export-mcap reads through it)
+from dwmp_data.sim.scenes import primitive_quat, primitives_from_privileged
+from dwmp_data.spec import CONTROL_HZ, JOINT_NAMES, PRIVILEGED, STATE
 
 PERIOD_NS = 1_000_000_000 // CONTROL_HZ
 WORLD, BASE, CAMERA = "world", "pelvis", "depth_camera"
 OBSTACLE_RGBA = (0.85, 0.45, 0.2, 0.85)
 TARGET_RGBA = (0.2, 0.8, 0.3, 0.9)
 TARGET_DIAMETER = 0.15
-_F = {name: i for i, name in enumerate(OBSTACLE_FIELDS)}
 
 
 def _vec(v) -> Vector3:
@@ -119,30 +116,6 @@ def step_message_class():
         pool.Add(fdp)
         desc = pool.FindMessageTypeByName("dwmp.Step")
     return message_factory.GetMessageClass(desc)
-
-
-def read_dataset_episode(path: Path | str, episode: int, cache_dir: Path | None = None, log=None) -> EpisodeData:
-    """One episode of a dwmp dataset, through the sampler's frame cache (built once per dataset)."""
-    from dwmp_data.sampler import FrameStore
-
-    store = FrameStore.open(path, Path(cache_dir) if cache_dir else None, log=log)
-    rows = {r["episode_index"]: r for r in store.episodes}
-    if episode not in rows:
-        have = f"0..{max(rows)}" if rows else "none"
-        raise DatasetError(f"{path} has no episode {episode} (episodes: {have})")
-    row = rows[episode]
-    sl = slice(row["from"], row["to"])
-    a = store.arrays
-    reward = np.asarray(a["next.reward"][sl], np.float32).reshape(-1)
-    n = len(reward)
-    meta = EpisodeMeta(**{**dict.fromkeys(EpisodeMeta.__dataclass_fields__), **episode_meta_of(row),
-                          "scene": "", "length": n, "episode_return": float(reward.sum())})  # fmt: skip
-    return EpisodeData(
-        state=np.asarray(a["observation.state"][sl]), target=np.asarray(a["observation.target"][sl]),
-        depth_mm=np.asarray(a[DEPTH_KEY][sl]), action=np.asarray(a["action"][sl]), reward=reward,
-        done=np.asarray(a["next.done"][sl], bool).reshape(-1), success=np.asarray(a["next.success"][sl], bool).reshape(-1),
-        privileged=np.asarray(a["observation.privileged"][sl]), meta=meta,
-    )  # fmt: skip
 
 
 def default_start_ns(meta: EpisodeMeta) -> int:
@@ -221,23 +194,14 @@ def scene_entities(ep: EpisodeData, ts: Timestamp) -> list[SceneEntity]:
     """One entity per stored obstacle primitive, plus the target (first frame; scenes are static)."""
     color = _rgba(OBSTACLE_RGBA)
     entities = []
-    for i in range(MAX_PRIMITIVES):
-        o = PRIVILEGED.get(ep.privileged[0], f"obstacle{i}").astype(np.float64)
-        if o[_F["present"]] < 0.5:
-            continue
-        kind = PRIMITIVE_KINDS[int(round(o[_F["kind"]]))]
-        center = o[[_F["cx"], _F["cy"], _F["cz"]]]
-        half = o[[_F["sx"], _F["sy"], _F["sz"]]]
-        q_yaw = geo.from_axis_angle([0, 0, 1], o[_F["yaw"]])
+    for i, p in enumerate(primitives_from_privileged(ep.privileged[0])):
+        pose, half = _pose(p["pos"], primitive_quat(p)), p["size"]
         ent = SceneEntity(timestamp=ts, frame_id=WORLD, id=f"obstacle{i}", metadata=[])
-        if kind == "box":
-            ent.cubes.append(CubePrimitive(pose=_pose(center, q_yaw), size=_vec(2 * half), color=color))
-        elif kind == "cylinder":  # radius sx, half length sy along the obstacle's y
-            q = geo.multiply(q_yaw, geo.from_axis_angle([1, 0, 0], math.pi / 2))
-            ent.cylinders.append(CylinderPrimitive(pose=_pose(center, q), size=_vec([2 * half[0], 2 * half[0], 2 * half[1]]),
+        if p["kind"] == "box":
+            ent.cubes.append(CubePrimitive(pose=pose, size=_vec(2 * np.asarray(half)), color=color))
+        else:  # cylinder: radius sx, half length sy along the obstacle's y
+            ent.cylinders.append(CylinderPrimitive(pose=pose, size=_vec([2 * half[0], 2 * half[0], 2 * half[1]]),
                                                    bottom_scale=1.0, top_scale=1.0, color=color))  # fmt: skip
-        else:
-            raise DatasetError(f"unknown primitive kind {kind!r}")
         entities.append(ent)
     tw = PRIVILEGED.get(ep.privileged[0], "target_w").astype(np.float64)
     tgt = SceneEntity(timestamp=ts, frame_id=WORLD, id="target")

@@ -51,6 +51,12 @@ class DepthConfig:
         """Control steps between camera frames."""
         return int(CONTROL_HZ // self.rate_hz)
 
+    @property
+    def focal_px(self) -> tuple[float, float]:
+        """Pinhole focal lengths (fx, fy) in pixels; the principal point is the image centre."""
+        t = math.tan(math.radians(self.fov_deg) / 2)
+        return self.width / 2 / t, self.height / 2 / t
+
 
 class DepthCamera:
     """Ray-cast depth against the static ``world`` model (floor + obstacles, see
@@ -60,13 +66,9 @@ class DepthCamera:
         self.world, self.cam_id, self.cfg = world, cam_id, cfg
         self._world_data = mujoco.MjData(world)
         mujoco.mj_forward(world, self._world_data)
-        f = 1.0 / math.tan(math.radians(cfg.fov_deg) / 2)
-        u = (np.arange(cfg.width) + 0.5) / cfg.width * 2 - 1
-        v = (np.arange(cfg.height) + 0.5) / cfg.height * 2 - 1
-        uu, vv = np.meshgrid(u / f, -v / f)  # row 0 is the top of the image
         # Camera-frame directions with unit z-component: mj_multiRay returns distances in units
         # of |vec|, so along these it returns z-depth directly.
-        self._dirs_cam = np.stack([uu, vv, -np.ones_like(uu)], -1).reshape(-1, 3)
+        self._dirs_cam = pixel_rays(cfg)
         self._vec = np.empty(self._dirs_cam.size)
         self._dist = np.empty(len(self._dirs_cam))
         self._geom = np.empty(len(self._dirs_cam), dtype=np.int32)
@@ -86,6 +88,16 @@ class DepthCamera:
     def pixel_rays(self) -> np.ndarray:
         """(H*W, 3) camera-frame directions with z = -1, for back-projecting depth to points."""
         return self._dirs_cam.copy()
+
+
+def pixel_rays(cfg: DepthConfig) -> np.ndarray:
+    """(H*W, 3) directions through the pixel centres in the camera frame (x right, y up, looking
+    along -z; row 0 is the top of the image), scaled to z = -1: z-depth d maps pixel i to d * ray i."""
+    f = 1.0 / math.tan(math.radians(cfg.fov_deg) / 2)
+    u = (np.arange(cfg.width) + 0.5) / cfg.width * 2 - 1
+    v = (np.arange(cfg.height) + 0.5) / cfg.height * 2 - 1
+    uu, vv = np.meshgrid(u / f, -v / f)
+    return np.stack([uu, vv, -np.ones_like(uu)], -1).reshape(-1, 3)
 
 
 def apply_noise(depth: np.ndarray, noise: DepthNoise, far: float, rng: np.random.Generator) -> np.ndarray:

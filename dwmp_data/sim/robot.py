@@ -189,3 +189,38 @@ def reset_data(m: mujoco.MjModel, d: mujoco.MjData, idx: ModelIndex, joint_pos: 
     lowest = min(d.geom_xpos[i][2] - m.geom_size[i][0] for i in feet)
     d.qpos[2] -= lowest
     mujoco.mj_forward(m, d)
+
+
+@dataclass(frozen=True)
+class KinematicsReplay:
+    """Link and camera poses of a recorded episode, from forward kinematics (no physics)."""
+
+    camera_pos: np.ndarray  # (T, 3) depth camera position, world frame
+    camera_mat: np.ndarray  # (T, 3, 3) camera axes as columns (x right, y up, z back: MuJoCo's camera frame)
+    body_pos: np.ndarray  # (T, B, 3) every robot body's origin (the world body left out)
+    bones: np.ndarray  # (N, 2) (child, parent) indices into body_pos: the kinematic tree
+    body_names: tuple[str, ...]
+
+
+def replay_kinematics(base_pos: np.ndarray, base_quat: np.ndarray, joint_pos: np.ndarray,
+                      policy: str = "fastsac") -> KinematicsReplay:  # fmt: skip
+    """Put the G1 in each recorded pose (pelvis position, quaternion w, x, y, z, joint angles) and
+    read where the depth camera and the links were: what the privileged base pose alone cannot say."""
+    T = len(base_pos)
+    assert base_quat.shape == (T, 4) and joint_pos.shape == (T, NUM_JOINTS), (base_quat.shape, joint_pos.shape)
+    m = build_model(None, policy)
+    d = mujoco.MjData(m)
+    idx = ModelIndex.of(m)
+    cam_pos, cam_mat = np.empty((T, 3)), np.empty((T, 3, 3))
+    body_pos = np.empty((T, m.nbody - 1, 3))
+    for t in range(T):
+        d.qpos[0:3], d.qpos[3:7], d.qpos[idx.qpos_adr] = base_pos[t], base_quat[t], joint_pos[t]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)  # camera poses are not part of mj_kinematics
+        cam_pos[t] = d.cam_xpos[idx.camera]
+        cam_mat[t] = d.cam_xmat[idx.camera].reshape(3, 3)
+        body_pos[t] = d.xpos[1:]
+    parent = m.body_parentid
+    bones = np.array([(b - 1, parent[b] - 1) for b in range(1, m.nbody) if parent[b] > 0], dtype=np.int64).reshape(-1, 2)
+    names = tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(1, m.nbody))
+    return KinematicsReplay(cam_pos, cam_mat, body_pos, bones, names)

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from dwmp_data.spec import MAX_PRIMITIVES, OBSTACLE_FIELDS
+from dwmp_data.spec import MAX_PRIMITIVES, OBSTACLE_FIELDS, PRIVILEGED
 
 FAMILIES = ("ceil", "bar", "narrow", "mbar", "mceilbar")
 SPLITS = ("seen", "unseen")
@@ -161,6 +161,32 @@ class SceneRecord:
         for i, p in enumerate(self.primitives):
             out[i] = [1.0, PRIMITIVE_KINDS.index(p["kind"]), *p["pos"], *p["size"], p["yaw"]]
         return out
+
+
+def primitives_from_privileged(privileged: np.ndarray) -> list[dict]:
+    """The obstacle primitives stored in one ``observation.privileged`` vector, as
+    :attr:`SceneRecord.primitives` dicts (the inverse of :meth:`SceneRecord.primitive_table`)."""
+    f = {name: i for i, name in enumerate(OBSTACLE_FIELDS)}
+    out = []
+    for i in range(MAX_PRIMITIVES):
+        o = PRIVILEGED.get(np.asarray(privileged), f"obstacle{i}").astype(np.float64)
+        if o[f["present"]] < 0.5:
+            continue
+        k = int(round(o[f["kind"]]))
+        if not 0 <= k < len(PRIMITIVE_KINDS):
+            raise SceneError(f"obstacle {i} has unknown primitive kind {k}")
+        out.append(_prim(PRIMITIVE_KINDS[k], *o[[f["cx"], f["cy"], f["cz"], f["sx"], f["sy"], f["sz"], f["yaw"]]]))
+    return out
+
+
+def primitive_quat(p: dict) -> np.ndarray:
+    """Orientation (w, x, y, z) of a primitive whose own axis is z: the yaw about the world z, and
+    for a cylinder a further 90 degrees about x, which lays its axis along the obstacle's y."""
+    cy, sy = math.cos(p["yaw"] / 2), math.sin(p["yaw"] / 2)
+    if p["kind"] != "cylinder":
+        return np.array([cy, 0.0, 0.0, sy])
+    c = math.cos(math.pi / 4)  # (cy, 0, 0, sy) * (c, c, 0, 0), Hamilton product
+    return np.array([cy * c, cy * c, sy * c, sy * c])
 
 
 def _lerp(a: float, b: float, t: float) -> float:

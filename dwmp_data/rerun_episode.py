@@ -1,0 +1,399 @@
+"""One dataset episode as a Rerun recording: what was observed, done and where (no model involved).
+
+Two timelines: ``frame`` (the step index within the episode) and ``time`` (seconds at 50 Hz).
+Everything per frame goes out column-wise (``send_columns``), one call per entity.
+
+| entity                           | archetype        | content                                                          |
+|----------------------------------|------------------|------------------------------------------------------------------|
+| ``depth/truth``                  | DepthImage       | the stored uint16 millimetres, exact (meter 1000; 0 = invalid)    |
+| ``proprio/<block>[/<group>]``    | Scalars          | ``observation.state`` / ``.target`` per wire-format block; joint   |
+|                                  |                  | blocks split by ``spec.JOINT_GROUPS``, series named by joint      |
+| ``action/joint_target/<group>``  | Scalars          | the PD position targets                                           |
+| ``episode/reward``, ``/return``  | Scalars          | ``next.reward`` and its running sum                               |
+| ``episode/done``, ``/success``   | Scalars (points) | a marker (value 1) on each frame where the flag is set            |
+| ``episode/events``               | TextLog          | the same frames in words (the outcome)                            |
+| ``episode/metadata``             | TextDocument     | the episode's metadata and scene record (markdown)                |
+| ``world/floor``                  | Boxes3D          | a floor slab under everything (static)                            |
+| ``world/obstacles/{boxes,cylinders}`` | Boxes3D / Cylinders3D | the primitives stored in ``observation.privileged`` (static) |
+| ``world/target``                 | Points3D         | ``target_w`` per frame                                            |
+| ``world/base_trajectory``        | LineStrips3D     | the pelvis path of the whole episode (static)                     |
+| ``world/robot``                  | LineStrips3D     | the G1's kinematic tree per frame (forward kinematics of the      |
+|                                  |                  | recorded pelvis pose and joint angles)                            |
+| ``world/camera``                 | Transform3D      | the depth camera's pose per frame (same forward kinematics)       |
+| ``world/camera/image``           | Pinhole          | its intrinsics: the frustum (static)                              |
+| ``world/depth_points``           | Points3D         | each new depth frame back-projected, world frame; invalid (0) and |
+|                                  |                  | no-return pixels (within 5% of the far clip) left out             |
+
+The depth camera's intrinsics are :class:`~dwmp_data.sim.depth.DepthConfig`'s (datasets do not
+store a field of view; ``dwmp collect`` always uses the default). :func:`episode_blueprint` lays
+the views out; :func:`record` writes the recording to an .rrd file, a spawned viewer or a served
+web viewer.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import quote
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from dwmp_data.episodes import MM_PER_M, EpisodeData, depth_to_m
+from dwmp_data.sim.depth import DepthConfig, pixel_rays
+from dwmp_data.sim.robot import replay_kinematics
+from dwmp_data.sim.scenes import FAMILIES, SceneError, make_scene, primitive_quat, primitives_from_privileged
+from dwmp_data.spec import (ACTION, CONTROL_HZ, DEPTH_FAR, JOINT_GROUPS, JOINT_INDEX, JOINT_NAMES, MAX_PRIMITIVES, PRIVILEGED,
+                            STATE, TARGET, Layout, wire_signature)  # fmt: skip
+
+APP_ID = "dwmp"
+FRAME, TIME = "frame", "time"
+DEPTH_TRUTH = "depth/truth"
+PROPRIO, ACTIONS = "proprio", "action"
+REWARD, RETURN, DONE, SUCCESS = "episode/reward", "episode/return", "episode/done", "episode/success"
+EVENTS, METADATA = "episode/events", "episode/metadata"
+WORLD = "world"
+FLOOR, BOXES, CYLINDERS = "world/floor", "world/obstacles/boxes", "world/obstacles/cylinders"
+TARGET_POINT, TRAJECTORY, ROBOT = "world/target", "world/base_trajectory", "world/robot"
+CAMERA, PINHOLE, DEPTH_POINTS = "world/camera", "world/camera/image", "world/depth_points"
+
+FAR_MM = DEPTH_FAR * MM_PER_M
+NO_RETURN = 0.95  # depth beyond this fraction of the far clip is "nothing hit" (plus noise)
+#: Series colours (tab10): a joint keeps its colour in every plot, truth and prediction alike.
+PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]], np.uint8)  # fmt: skip
+
+
+# ---------------------------------------------------------------- column helpers
+def time_columns(frames: np.ndarray, fps: int = CONTROL_HZ) -> list[rr.TimeColumn]:
+    """Both timelines for the given frame indices."""
+    frames = np.asarray(frames, np.int64)
+    return [rr.TimeColumn(FRAME, sequence=frames), rr.TimeColumn(TIME, duration=frames / fps)]
+
+
+def send_depth(rec: rr.RecordingStream, path: str, depth_mm: np.ndarray, frames: np.ndarray,
+               depth_range: tuple[float, float] = (0.0, FAR_MM), colormap: str = "turbo") -> None:  # fmt: skip
+    """uint16 millimetre images (n, H, W) as a DepthImage column: the pixels go out unchanged."""
+    assert depth_mm.dtype == np.uint16 and depth_mm.ndim == 3 and len(depth_mm) == len(frames), (depth_mm.shape, len(frames))
+    n, h, w = depth_mm.shape
+    fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype=rr.ChannelDatatype.U16)
+    rec.log(path, rr.DepthImage.from_fields(format=fmt, meter=MM_PER_M, depth_range=depth_range, colormap=colormap), static=True)
+    buf = np.ascontiguousarray(depth_mm, dtype="<u2").reshape(n, -1).view(np.uint8)
+    rec.send_columns(path, indexes=time_columns(frames), columns=rr.DepthImage.columns(buffer=buf))
+
+
+def send_series(rec: rr.RecordingStream, path: str, values: np.ndarray, names: Sequence[str], frames: np.ndarray,
+                width: float = 1.5, colors: np.ndarray | None = None) -> None:  # fmt: skip
+    """(n, k) values as k named line series of one entity."""
+    values = np.asarray(values, np.float64).reshape(len(frames), -1)
+    k = values.shape[1]
+    assert len(names) == k, (path, names, values.shape)
+    colors = PALETTE[np.arange(k) % len(PALETTE)] if colors is None else colors
+    rec.log(path, rr.SeriesLines(names=list(names), colors=colors, widths=[width] * k), static=True)
+    rec.send_columns(path, indexes=time_columns(frames), columns=rr.Scalars.columns(scalars=values))
+
+
+def layout_series(root: str, layout: Layout, blocks: Sequence[str] | None = None) -> list[tuple[str, np.ndarray, list[str]]]:
+    """(entity path, slot indices, series names) per plot of ``layout``: one per block, joint
+    blocks split by joint group. Slot indices come from ``layout.slices``, never literals."""
+    out = []
+    for b in layout.blocks:
+        if blocks is not None and b.name not in blocks:
+            continue
+        sl = layout.slices[b.name]
+        if b.labels == JOINT_NAMES:
+            for group, names in JOINT_GROUPS.items():
+                cols = np.array([sl.start + JOINT_INDEX[n] for n in names])
+                out.append((f"{root}/{b.name}/{group}", cols, [n.removesuffix("_joint") for n in names]))
+        else:
+            out.append((f"{root}/{b.name}", np.arange(sl.start, sl.stop), list(b.labels)))
+    return out
+
+
+def send_layout(rec: rr.RecordingStream, root: str, layout: Layout, values: np.ndarray, frames: np.ndarray,
+                blocks: Sequence[str] | None = None, suffix: str = "", width: float = 1.5) -> None:  # fmt: skip
+    """A wire-format vector series (n, layout.size) as the plots of :func:`layout_series`."""
+    assert values.shape == (len(frames), layout.size), (layout.name, values.shape, len(frames))
+    for path, cols, names in layout_series(root, layout, blocks):
+        send_series(rec, path, values[:, cols], [n + suffix for n in names], frames, width)
+
+
+# ---------------------------------------------------------------- the episode
+def log_episode(rec: rr.RecordingStream, ep: EpisodeData, title: str, depth_cfg: DepthConfig | None = None) -> None:
+    """Everything the dataset holds about ``ep``; ``title`` heads the metadata document."""
+    frames = np.arange(len(ep))
+    send_depth(rec, DEPTH_TRUTH, ep.depth_mm, frames)
+    send_layout(rec, PROPRIO, STATE, ep.state, frames)
+    send_layout(rec, PROPRIO, TARGET, ep.target, frames)
+    send_layout(rec, ACTIONS, ACTION, ep.action, frames)
+    _log_outcome(rec, ep, frames)
+    cfg = depth_cfg or DepthConfig(height=ep.depth_mm.shape[1], width=ep.depth_mm.shape[2])
+    _log_scene(rec, ep, frames, cfg)
+    rec.log(METADATA, rr.TextDocument(metadata_markdown(ep, title, cfg), media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def _log_outcome(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray) -> None:
+    send_series(rec, REWARD, ep.reward, ["reward"], frames)
+    send_series(rec, RETURN, np.cumsum(ep.reward.astype(np.float64)), ["return"], frames)
+    events = []
+    for path, flag, marker, color in ((DONE, ep.done, "diamond", (214, 39, 40)), (SUCCESS, ep.success, "circle", (44, 160, 44))):
+        name = path.rsplit("/", 1)[1]
+        rec.log(path, rr.SeriesPoints(names=name, markers=marker, marker_sizes=8.0, colors=color), static=True)
+        at = frames[flag]
+        if len(at):
+            rec.send_columns(path, indexes=time_columns(at), columns=rr.Scalars.columns(scalars=np.ones(len(at))))
+        events += [(int(f), name) for f in at]
+    if events:
+        events.sort()
+        outcome = ep.meta.outcome or "?"
+        text = [f"frame {f}: {name} (outcome {outcome})" for f, name in events]
+        rec.send_columns(EVENTS, indexes=time_columns([f for f, _ in events]),
+                         columns=rr.TextLog.columns(text=text, level=["INFO"] * len(text)))  # fmt: skip
+
+
+def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg: DepthConfig) -> None:
+    base_p = PRIVILEGED.get(ep.privileged, "base_pos_w").astype(np.float64)
+    base_q = PRIVILEGED.get(ep.privileged, "base_quat_w").astype(np.float64)
+    target_w = PRIVILEGED.get(ep.privileged, "target_w").astype(np.float64)
+    prims = primitives_from_privileged(ep.privileged[0])
+
+    xy = np.concatenate([base_p[:, :2], target_w[:, :2], np.array([p["pos"][:2] for p in prims]).reshape(-1, 2)])
+    lo, hi = xy.min(0) - 1.0, xy.max(0) + 1.0
+    rec.log(FLOOR, rr.Boxes3D(centers=[[*(lo + hi) / 2, -0.005]], half_sizes=[[*(hi - lo) / 2, 0.005]],
+                              colors=[(90, 102, 115)], fill_mode="solid"), static=True)  # fmt: skip
+    for path, kind in ((BOXES, "box"), (CYLINDERS, "cylinder")):
+        ps = [p for p in prims if p["kind"] == kind]
+        if not ps:
+            continue
+        quats = [rr.Quaternion(xyzw=primitive_quat(p)[[1, 2, 3, 0]]) for p in ps]
+        common = dict(centers=[p["pos"] for p in ps], quaternions=quats, colors=[(217, 115, 51)] * len(ps),
+                      labels=[f"{kind} {i}" for i in range(len(ps))], fill_mode="solid")  # fmt: skip
+        if kind == "box":
+            rec.log(path, rr.Boxes3D(half_sizes=[p["size"] for p in ps], **common), static=True)
+        else:  # radius sx, half length sy
+            rec.log(path, rr.Cylinders3D(radii=[p["size"][0] for p in ps], lengths=[2 * p["size"][1] for p in ps], **common), static=True)
+    rec.log(TRAJECTORY, rr.LineStrips3D([base_p], colors=[(66, 135, 245)], radii=0.01), static=True)
+    rec.log(TARGET_POINT, rr.Points3D.from_fields(radii=0.08, colors=[(51, 204, 77)], labels=["target"]), static=True)
+    rec.send_columns(TARGET_POINT, indexes=time_columns(frames), columns=rr.Points3D.columns(positions=target_w))
+
+    kin = replay_kinematics(base_p, base_q, STATE.get(ep.state, "joint_pos").astype(np.float64))
+    bones = kin.body_pos[:, kin.bones]  # (T, N, 2, 3): child and parent origin per bone
+    rec.log(ROBOT, rr.LineStrips3D.from_fields(colors=[(230, 230, 230)], radii=0.015), static=True)
+    rec.send_columns(ROBOT, indexes=time_columns(frames),
+                     columns=rr.LineStrips3D.columns(strips=bones.reshape(-1, 2, 3)).partition([len(kin.bones)] * len(frames)))  # fmt: skip
+    rec.send_columns(CAMERA, indexes=time_columns(frames),
+                     columns=rr.Transform3D.columns(translation=kin.camera_pos, mat3x3=kin.camera_mat))  # fmt: skip
+    rec.log(PINHOLE, rr.Pinhole(focal_length=list(cfg.focal_px), width=cfg.width, height=cfg.height,
+                                camera_xyz=rr.ViewCoordinates.RUB, image_plane_distance=0.3), static=True)  # fmt: skip
+
+    # Back-project each new camera frame (depth is held between 10 Hz frames) into the world.
+    new = np.flatnonzero(np.r_[True, (ep.depth_mm[1:] != ep.depth_mm[:-1]).any((1, 2))])
+    z = depth_to_m(ep.depth_mm[new]).reshape(len(new), -1)
+    valid = (z > 0) & (z < NO_RETURN * cfg.far)
+    cam = z[..., None] * pixel_rays(cfg)[None]  # (S, HW, 3) camera frame
+    world = np.einsum("sij,skj->ski", kin.camera_mat[new], cam) + kin.camera_pos[new, None]
+    rec.log(DEPTH_POINTS, rr.Points3D.from_fields(radii=0.012, colors=[(120, 200, 255)]), static=True)
+    rec.send_columns(DEPTH_POINTS, indexes=time_columns(frames[new]),
+                     columns=rr.Points3D.columns(positions=world[valid].astype(np.float32)).partition(valid.sum(1)))  # fmt: skip
+
+
+def metadata_markdown(ep: EpisodeData, title: str, cfg: DepthConfig) -> str:
+    m = ep.meta
+    rows = [("frames", f"{len(ep)} ({len(ep) / CONTROL_HZ:.2f} s at {CONTROL_HZ} Hz)"), ("outcome", m.outcome),
+            ("return", f"{ep.reward.sum():.3f}"), ("family / split", f"{m.family} / {m.split}"), ("seed", m.seed),
+            ("difficulty", m.difficulty), ("policy", m.policy_id), ("phase", m.phase), ("exploration level", m.exploration),
+            ("obstacle contact steps", m.contact_steps), ("plan index", m.plan_index),
+            ("depth", f"{cfg.height}x{cfg.width} uint16 mm, far {cfg.far} m, fov {cfg.fov_deg} deg"),
+            ("wire format", wire_signature((cfg.height, cfg.width)))]  # fmt: skip
+    lines = [f"# {title}", "", "| field | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in rows], "", "## Scene"]
+    prims = primitives_from_privileged(ep.privileged[0])
+    lines += ["", f"{len(prims)} obstacle primitive(s) stored in `observation.privileged`:", "",
+              "| kind | centre (m) | half size (m) | yaw (rad) |", "|---|---|---|---|"]  # fmt: skip
+    lines += [f"| {p['kind']} | {_fmt(p['pos'])} | {_fmt(p['size'])} | {p['yaw']:.3f} |" for p in prims]
+    lines += ["", _scene_record_text(ep, prims)]
+    return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    return "(" + ", ".join(f"{x:.3f}" for x in v) + ")"
+
+
+def _scene_record_text(ep: EpisodeData, prims: list[dict]) -> str:
+    """The scene regenerated from the episode's (family, split, seed, difficulty), checked against
+    the stored primitives."""
+    m = ep.meta
+    if m.family not in FAMILIES or m.seed is None or m.seed < 0 or m.difficulty is None:
+        return "No scene record: the episode has no generator metadata (e.g. an imported real log)."
+    try:
+        scene = make_scene(m.family, m.split, int(m.seed), float(m.difficulty))
+    except SceneError as e:
+        return f"The scene record could not be regenerated: {e}"
+    stored = np.stack([PRIVILEGED.get(ep.privileged[0], f"obstacle{i}") for i in range(MAX_PRIMITIVES)])
+    same = np.allclose(scene.primitive_table(), stored, atol=1e-5)
+    parts = [f"Scene record regenerated from ({m.family}, {m.split}, seed {m.seed}, difficulty {m.difficulty}): "
+             + ("matches the stored primitives." if same else "**differs from the stored primitives** (another scene version?)."),
+             "", "| component | centre (m) | yaw (rad) | parameters |", "|---|---|---|---|"]  # fmt: skip
+    parts += [f"| {c.kind} | {_fmt(c.center)} | {c.yaw:.3f} | "
+              + ", ".join(f"{k} {v:.3f}" for k, v in c.params.items()) + " |" for c in scene.components]  # fmt: skip
+    parts += ["", f"target {_fmt(scene.target)}"]
+    return "\n".join(parts)
+
+
+# ---------------------------------------------------------------- blueprint
+def scene_view(ep: EpisodeData) -> rrb.Spatial3DView:
+    """The 3D scene, seen from behind and above the start, looking along the path."""
+    base = PRIVILEGED.get(ep.privileged, "base_pos_w").astype(np.float64)
+    target = PRIVILEGED.get(ep.privileged, "target_w")[0].astype(np.float64)
+    mid = (base[0] + target) / 2
+    eye = base[0] - 1.6 * (target - base[0]) / max(np.linalg.norm(target[:2] - base[0, :2]), 1e-6)
+    eye[2] = 3.0
+    return rrb.Spatial3DView(origin=WORLD, name="scene", eye_controls=rrb.EyeControls3D(position=eye, look_target=[mid[0], mid[1], 0.3]))
+
+
+def depth_view(path: str, name: str) -> rrb.Spatial2DView:
+    return rrb.Spatial2DView(origin=path, name=name)
+
+
+def plot_views(root: str, layout: Layout, block: str, label: str = "",
+               extra: Callable[[str], list[str]] | None = None) -> list[rrb.TimeSeriesView]:  # fmt: skip
+    """One time-series view per plot of a block (per joint group for joint blocks), titled
+    ``label [group]``; ``extra(path)`` names more entities to draw in the same view."""
+    views = []
+    for path, _, _ in layout_series(root, layout, [block]):
+        group = path.removeprefix(f"{root}/{block}").strip("/")
+        views.append(rrb.TimeSeriesView(origin="/", contents=[f"/{path}", *(f"/{p}" for p in (extra(path) if extra else []))],
+                                        name=f"{label or block} {group}".strip()))  # fmt: skip
+    return views
+
+
+def episode_tabs(extra: Callable[[str], list[str]] | None = None,
+                 more: dict[str, list[rrb.View]] | None = None) -> list[rrb.Container]:  # fmt: skip
+    """The raw episode's plots, one tab per kind; ``extra`` adds entities to the proprioception
+    plots (see :func:`plot_views`), ``more`` appends views to the tab of that name."""
+    def tab(name, views):
+        return rrb.Vertical(*views, *(more or {}).get(name, []), name=name)
+
+    base = [v for b in ("lin_vel_b", "ang_vel_b", "gravity_b", "gait_clock") for v in plot_views(PROPRIO, STATE, b, extra=extra)]
+    return [
+        tab("joint positions", plot_views(PROPRIO, STATE, "joint_pos", "q", extra)),
+        tab("joint velocities", plot_views(PROPRIO, STATE, "joint_vel", "dq", extra)),
+        tab("actions", plot_views(ACTIONS, ACTION, "joint_target", "q target")),
+        tab("base", [*base, *plot_views(PROPRIO, TARGET, "target_h", "target (heading frame)", extra)]),
+        tab("episode", [rrb.TimeSeriesView(origin="/", contents=[f"/{REWARD}", f"/{DONE}", f"/{SUCCESS}"], name="reward, done, success"),
+                        rrb.TimeSeriesView(origin=f"/{RETURN}", name="return"), rrb.TextLogView(origin=f"/{EVENTS}", name="events")]),
+    ]  # fmt: skip
+
+
+def episode_blueprint(ep: EpisodeData, depth_panel: rrb.Container | None = None,
+                      tabs_extra: Callable[[str], list[str]] | None = None, tabs_more: dict[str, list[rrb.View]] | None = None,
+                      last_tabs: Sequence[rrb.Container] = (), metadata_tab: bool = False) -> rrb.Blueprint:  # fmt: skip
+    """3D scene above the depth views on the left, tabs of plots on the right (joint positions
+    open). Without a ``depth_panel`` the stored depth sits beside the metadata, else
+    ``metadata_tab`` puts it in a tab; ``tabs_extra`` / ``tabs_more`` go to :func:`episode_tabs`."""
+    meta = rrb.TextDocumentView(origin=f"/{METADATA}", name="metadata")
+    if depth_panel is None:
+        depth_panel = rrb.Horizontal(depth_view(DEPTH_TRUTH, "depth (stored)"), meta)
+    tabs = [*episode_tabs(tabs_extra, tabs_more), *last_tabs, *([rrb.Vertical(meta, name="metadata")] if metadata_tab else [])]
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Vertical(scene_view(ep), depth_panel, row_shares=[1, 1]), rrb.Tabs(*tabs, active_tab=0),
+                       column_shares=[3, 2]),
+        rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(timeline=TIME),
+        auto_views=False, auto_layout=False,
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------- where the recording goes
+SINKS = ("save", "spawn", "serve")
+
+
+@dataclass(frozen=True)
+class Sink:
+    """``save`` to an .rrd file (headless), ``spawn`` the desktop viewer, or ``serve`` the web
+    viewer on localhost (gRPC on ``grpc_port``, the viewer page on ``web_port``)."""
+
+    mode: str = "save"
+    path: Path | None = None
+    web_port: int = 9090
+    grpc_port: int = 9876
+
+    def __post_init__(self):
+        if self.mode not in SINKS:
+            raise ValueError(f"unknown sink {self.mode!r}; choose one of {', '.join(SINKS)}")
+        if self.mode == "save":
+            if self.path is None:
+                raise ValueError("saving needs a file name (--save out.rrd)")
+            if Path(self.path).is_dir():
+                raise ValueError(f"--save {self.path} is a directory; give a file name such as episode.rrd")
+
+
+@dataclass
+class Recording:
+    stream: rr.RecordingStream  # keep it alive while a spawned or served viewer reads from it
+    location: str  # the .rrd path, the web viewer's address or the spawned viewer's gRPC address
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+def _viewer_executable() -> str | None:
+    exe = Path(sys.executable).with_name("rerun")  # the viewer installed beside this Python
+    return str(exe) if exe.exists() else None
+
+
+def record(sink: Sink, blueprint: rrb.Blueprint, name: str, fill: Callable[[rr.RecordingStream], None]) -> Recording:
+    """Open ``sink``, let ``fill`` log into it, and finish. A saved file appears only complete:
+    it is written under a temporary name and renamed at the end (removed if ``fill`` fails)."""
+    rec = rr.RecordingStream(APP_ID)
+    rec.send_recording_name(name)
+    if sink.mode == "save":
+        out = Path(sink.path)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(f".{out.stem}.{os.getpid()}.part{out.suffix}")
+        rec.save(tmp, default_blueprint=blueprint)
+        try:
+            try:
+                fill(rec)
+                rec.flush()
+            finally:
+                rec.disconnect()  # closes the file either way
+            tmp.replace(out)
+        finally:
+            tmp.unlink(missing_ok=True)  # only left when something failed
+        return Recording(rec, str(out))
+    if sink.mode == "serve":
+        for port, flag in ((sink.grpc_port, "--grpc-port"), (sink.web_port, "--web-port")):
+            if not _port_free(port):  # a busy gRPC port only logs errors from a background thread
+                raise ValueError(f"port {port} is in use; pass another {flag}")
+        uri = rec.serve_grpc(grpc_port=sink.grpc_port, default_blueprint=blueprint)
+        try:
+            rr.serve_web_viewer(web_port=sink.web_port, open_browser=False, connect_to=uri)
+        except RuntimeError as e:
+            raise ValueError(f"cannot serve the web viewer on port {sink.web_port} ({e}); pass another --web-port") from None
+        fill(rec)
+        rec.flush()
+        return Recording(rec, f"http://localhost:{sink.web_port}/?url={quote(uri, safe='')}")
+    rr.spawn(port=sink.grpc_port, recording=rec, default_blueprint=blueprint, executable_path=_viewer_executable())
+    fill(rec)
+    rec.flush()
+    return Recording(rec, f"rerun+http://127.0.0.1:{sink.grpc_port}/proxy")
+
+
+def inspect_episode(dataset: Path | str, episode: int, sink: Sink, log=None) -> Recording:
+    """The raw episode (no model) into ``sink``, laid out by :func:`episode_blueprint`."""
+    from dwmp_data.sampler import read_dataset_episode
+
+    ep = read_dataset_episode(dataset, episode, log=log)
+    title = f"{dataset} episode {episode}"
+    return record(sink, episode_blueprint(ep), title, lambda rec: log_episode(rec, ep, title))

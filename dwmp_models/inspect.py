@@ -1,0 +1,220 @@
+"""``dwmp inspect episode``: one episode and what a world model believes of it, in one Rerun recording.
+
+Without a checkpoint the recording is the raw episode of :mod:`dwmp_data.rerun_episode`. With
+one, :func:`dwmp_models.imagination.imagine_episode` runs the model over the whole episode and
+these entities are added (depth as uint16 millimetres like the stored frames, proprioception in
+the wire format's units):
+
+| entity                                  | content                                                    |
+|-----------------------------------------|------------------------------------------------------------|
+| ``depth/reconstruction``                | the posterior decoded at every frame                       |
+| ``depth/openloop``                      | open-loop imagination: posterior over frames [0, context), |
+|                                         | then the prior alone; frames context .. context+horizon-1  |
+| ``depth/rolling``                       | at frame t, the prediction made ``horizon`` steps earlier  |
+|                                         | (from frame context + horizon - 1 on)                      |
+| ``depth/error/{reconstruction,openloop,rolling}`` | abs(prediction - truth), mm (0 .. 1 m shown)     |
+| ``prediction/rolling/<block>[/<group>]``  | proprioception predicted ``horizon`` steps ahead (for dwmp |
+|                                         | psi(K^k phi(o_{t-k})), the Koopman k-step prediction)      |
+| ``prediction/openloop/<block>[/<group>]`` | proprioception of the open-loop rollout                  |
+| ``prediction/error/joint_pos``          | mean abs error of the rolling joint positions per joint group (rad) |
+| ``prediction/error/{depth_mse,prop_mse}/<mode>`` | per-frame MSE of each mode (depth per pixel in units of |
+|                                         | the far clip; proprioception normalised, as ``dwmp eval-wm``) |
+| ``imagination_error/depth/{model,copy_last}`` | error vs horizon k = 1..horizon (static BarCharts, |
+| ``imagination_error/proprio/model``     | abscissa k): depth MSE of the model beside copying the last |
+|                                         | observed frame, and the proprioception MSE                  |
+| ``model/metadata``                      | checkpoint, model, the numbers of the bar charts (markdown) |
+
+Error vs horizon is a static bar chart over k rather than scalars on a second ``horizon``
+timeline: Rerun plots against the one active timeline, so such a plot would stay empty while the
+user scrubs frames; the bar chart is readable at once and costs nothing to draw. Imagination
+entities start after the context (the open-loop ones are cleared after their last frame).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from dwmp_data import rerun_episode as rre
+from dwmp_data.episodes import EpisodeData, depth_to_mm
+from dwmp_data.lerobot_io import check_features, depth_shape_of, read_info
+from dwmp_data.sampler import read_dataset_episode
+from dwmp_data.spec import DEPTH_FAR, JOINT_GROUPS, JOINT_INDEX, STATE, TARGET, wire_signature
+
+RECON, OPENLOOP, ROLLING = "depth/reconstruction", "depth/openloop", "depth/rolling"
+ERROR = "depth/error"
+PRED = "prediction"
+HORIZON, MODEL_META = "imagination_error", "model/metadata"
+MODES = ("reconstruction", "openloop", "rolling")
+ERROR_RANGE_MM = (0.0, 1000.0)
+MODE_COLORS = np.array([[127, 127, 127], [31, 119, 180], [214, 39, 40]], np.uint8)
+
+
+@dataclass
+class InspectResult:
+    location: str  # .rrd path or viewer address
+    recording: rr.RecordingStream  # keep alive while a viewer reads it
+    summary: dict
+
+
+def check_wire(dataset: Path, checkpoint: Path, ck: dict) -> None:
+    """The checkpoint and the dataset must share the wire format (slot names and depth size)."""
+    from dwmp_models.checkpoint import CheckpointError
+
+    check_features(dataset)  # the dataset holds this dwmp's wire format, at its own depth size
+    shape = depth_shape_of(read_info(dataset))
+    ds_wire = wire_signature(shape)
+    if ck.get("wire") != ds_wire:
+        raise CheckpointError(f"{checkpoint} was trained on wire format {ck.get('wire')} (depth {tuple(ck['model_config']['depth_shape'])}), "
+                              f"but {dataset} is {ds_wire} (depth {shape}); use a checkpoint trained on this format, "
+                              "or inspect without --checkpoint")  # fmt: skip
+
+
+def inspect_episode(dataset: Path | str, episode: int, sink: rre.Sink, checkpoint: Path | str | None = None,
+                    context: int = 8, horizon: int = 32, log=None) -> InspectResult:  # fmt: skip
+    """Write the inspection of ``episode`` to ``sink``. Every check (episode index, features,
+    wire format, span) runs before the sink opens, so a refused inspection writes nothing."""
+    dataset = Path(dataset)
+    title = f"{dataset} episode {episode}"
+    if checkpoint is None:
+        rec = rre.inspect_episode(dataset, episode, sink, log=log)
+        return InspectResult(rec.location, rec.stream, {"model": None})
+    from dwmp_models.checkpoint import load_world_model
+    from dwmp_models.imagination import check_span, episode_batch, imagine_episode
+
+    model, norm, ck = load_world_model(checkpoint)
+    check_wire(dataset, Path(checkpoint), ck)
+    ep = read_dataset_episode(dataset, episode, log=log)
+    check_span(len(ep), context, horizon)
+    im = imagine_episode(model, episode_batch(ep, norm), context, horizon)
+    summary = _summary(im, ck, checkpoint)
+    bp = model_blueprint(ep, im)
+
+    def fill(rec: rr.RecordingStream) -> None:
+        rre.log_episode(rec, ep, title)
+        log_imagination(rec, ep, im, norm)
+        rec.log(MODEL_META, rr.TextDocument(model_markdown(summary, im), media_type=rr.MediaType.MARKDOWN), static=True)
+
+    rec = rre.record(sink, bp, f"{title} + {ck['model_config']['kind']}", fill)
+    return InspectResult(rec.location, rec.stream, summary)
+
+
+# ---------------------------------------------------------------- logging
+def _mm(unit: np.ndarray) -> np.ndarray:
+    """Depth in [0, 1] of the far clip (the decoders' range) -> uint16 millimetres."""
+    return depth_to_mm(np.clip(unit, 0.0, 1.0) * DEPTH_FAR)
+
+
+def _abs_error_mm(pred_mm: np.ndarray, truth_mm: np.ndarray) -> np.ndarray:
+    return np.abs(pred_mm.astype(np.int32) - truth_mm.astype(np.int32)).astype(np.uint16)
+
+
+def log_imagination(rec: rr.RecordingStream, ep: EpisodeData, im, norm) -> None:
+    from dwmp_models.batch import depth_unit  # (torch: imported only when a model is inspected)
+
+    T = len(ep)
+    frames = np.arange(T)
+    truth_unit = depth_unit(ep.depth_mm)
+    truth_prop = norm.prop(ep.state, ep.target)  # o^prop = [state, target], normalised (batch.PROP_NAMES)
+    modes = [("reconstruction", RECON, frames, im.recon_depth, im.recon_prop)]
+    if im.can_imagine:
+        modes += [("openloop", OPENLOOP, im.openloop_frames, im.openloop_depth, im.openloop_prop),
+                  ("rolling", ROLLING, im.rolling_frames, im.rolling_depth, im.rolling_prop)]  # fmt: skip
+    for i, (mode, path, fr, depth, prop) in enumerate(modes):
+        pred_mm = _mm(depth)
+        rre.send_depth(rec, path, pred_mm, fr)
+        rre.send_depth(rec, f"{ERROR}/{mode}", _abs_error_mm(pred_mm, ep.depth_mm[fr]), fr, ERROR_RANGE_MM, "magma")
+        color = MODE_COLORS[i : i + 1]
+        rre.send_series(rec, f"{PRED}/error/depth_mse/{mode}", ((depth - truth_unit[fr]) ** 2).mean((1, 2)), [mode], fr, colors=color)
+        if prop is not None:
+            rre.send_series(rec, f"{PRED}/error/prop_mse/{mode}", ((prop - truth_prop[fr]) ** 2).mean(1), [mode], fr, colors=color)
+        if mode != "reconstruction":
+            state, target = _split_prop(norm.prop_to_raw(prop))
+            k = f" ({mode}, k={im.horizon})" if mode == "rolling" else f" (open-loop from {im.context})"
+            width = 1.0 if mode == "rolling" else 2.5
+            rre.send_layout(rec, f"{PRED}/{mode}", STATE, state, fr, suffix=k, width=width)
+            rre.send_layout(rec, f"{PRED}/{mode}", TARGET, target, fr, suffix=k, width=width)
+    if not im.can_imagine:
+        return
+    end = im.openloop_frames[-1] + 1
+    if end < T:  # the open-loop views go blank after their last frame
+        for path in (OPENLOOP, f"{ERROR}/openloop"):
+            rec.send_columns(path, indexes=rre.time_columns([end]), columns=rr.Clear.columns(is_recursive=[False]))
+    fr = im.rolling_frames
+    err = np.abs(STATE.get(ep.state[fr], "joint_pos") - STATE.get(_split_prop(norm.prop_to_raw(im.rolling_prop))[0], "joint_pos"))
+    rre.send_series(rec, f"{PRED}/error/joint_pos", np.stack([err[:, _group_cols(g)].mean(1) for g in JOINT_GROUPS], 1),
+                    [f"{g} |q error| (k={im.horizon})" for g in JOINT_GROUPS], fr)  # fmt: skip
+    log_horizon_error(rec, im)
+
+
+def _split_prop(prop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """o^prop (..., P) -> (observation.state, observation.target) parts (batch.PROP_NAMES order)."""
+    assert prop.shape[-1] == STATE.size + TARGET.size, prop.shape
+    return prop[..., : STATE.size], prop[..., STATE.size :]
+
+
+def _group_cols(group: str) -> list[int]:
+    return [JOINT_INDEX[n] for n in JOINT_GROUPS[group]]
+
+
+def log_horizon_error(rec: rr.RecordingStream, im) -> None:
+    """Error vs horizon k as static bar charts: the model's depth MSE beside copying the last
+    observed frame (bars side by side at each k), and the proprioception MSE."""
+    k = np.arange(1, im.horizon + 1, dtype=np.float64)
+    half = np.full(im.horizon, 0.4)
+    rec.log(f"{HORIZON}/depth/model", rr.BarChart(im.depth_mse_k, abscissa=k - 0.2, widths=half, color=MODE_COLORS[2]), static=True)
+    rec.log(f"{HORIZON}/depth/copy_last", rr.BarChart(im.copy_last_mse_k, abscissa=k + 0.2, widths=half, color=MODE_COLORS[0]), static=True)
+    rec.log(f"{HORIZON}/proprio/model", rr.BarChart(im.prop_mse_k, abscissa=k, widths=np.full(im.horizon, 0.8), color=MODE_COLORS[1]), static=True)
+
+
+def _summary(im, ck: dict, checkpoint) -> dict:
+    out = {"checkpoint": str(checkpoint), "model": ck["model_config"]["kind"], "step": ck.get("step"),
+           "trained_on": ck.get("dataset", {}).get("path"), "context": im.context, "horizon": im.horizon,
+           "recon_depth_mse": None}  # fmt: skip
+    if im.can_imagine:
+        out.update(error_starts=len(im.error_starts), depth_mse_k=im.depth_mse_k.tolist(),
+                   copy_last_mse_k=im.copy_last_mse_k.tolist(), prop_mse_k=im.prop_mse_k.tolist())  # fmt: skip
+    return out
+
+
+def model_markdown(summary: dict, im) -> str:
+    lines = [f"# {summary['model']} world model", "", "| field | value |", "|---|---|",
+             *[f"| {k} | {summary[k]} |" for k in ("checkpoint", "model", "step", "trained_on", "context", "horizon")]]  # fmt: skip
+    if not im.can_imagine:
+        return "\n".join([*lines, "", "This model has no temporal prior: only the reconstruction is shown."])
+    lines += ["", f"## Imagination error vs horizon ({summary['error_starts']} evenly spaced starts)", "",
+              "| k | depth MSE | copy last | proprio MSE |", "|---|---|---|---|"]  # fmt: skip
+    for k in range(1, im.horizon + 1):
+        lines.append(f"| {k} | {im.depth_mse_k[k - 1]:.5f} | {im.copy_last_mse_k[k - 1]:.5f} | {im.prop_mse_k[k - 1]:.4f} |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- blueprint
+def model_blueprint(ep: EpisodeData, im) -> rrb.Blueprint:
+    """The raw layout with the depth views side by side (truth, reconstruction, open-loop,
+    rolling; their errors below) and the predictions drawn into the proprioception plots."""
+    v = rre.depth_view
+    top = [v(rre.DEPTH_TRUTH, "truth"), v(RECON, "posterior reconstruction")]
+    bottom = [rrb.TextDocumentView(origin=f"/{rre.METADATA}", name="metadata"), v(f"{ERROR}/reconstruction", "|error| reconstruction")]
+    if im.can_imagine:
+        c, k = im.context, im.horizon
+        top += [v(OPENLOOP, f"open-loop (frames {c}..{c + k - 1})"), v(ROLLING, f"rolling: predicted {k} steps earlier")]
+        bottom[0] = rrb.BarChartView(origin=f"/{HORIZON}/depth", name="depth MSE vs horizon k: model | copy last", plot_legend=rrb.Corner2D.LeftTop)
+        bottom += [v(f"{ERROR}/openloop", "|error| open-loop"), v(f"{ERROR}/rolling", "|error| rolling")]
+    grid = rrb.Grid(*top, *bottom, grid_columns=len(top))
+
+    def predicted(path: str) -> list[str]:
+        rel = path.removeprefix(f"{rre.PROPRIO}/")
+        return [f"{PRED}/rolling/{rel}", f"{PRED}/openloop/{rel}"] if im.can_imagine else []
+
+    errors = [rrb.TimeSeriesView(origin=f"/{PRED}/error/depth_mse", name="depth MSE per frame"),
+              rrb.TimeSeriesView(origin=f"/{PRED}/error/prop_mse", name="proprio MSE per frame (normalised)")]  # fmt: skip
+    more = {"joint positions": [rrb.TimeSeriesView(origin=f"/{PRED}/error/joint_pos", name="|q error| per group")]} if im.can_imagine else {}
+    if im.can_imagine:
+        errors.append(rrb.BarChartView(origin=f"/{HORIZON}/proprio", name="proprio MSE vs horizon k (normalised)"))
+    first = [rrb.Vertical(*errors, rrb.TextDocumentView(origin=f"/{MODEL_META}", name="model"), name="model errors")]
+    return rre.episode_blueprint(ep, depth_panel=grid, tabs_extra=predicted, tabs_more=more, last_tabs=first, metadata_tab=True)

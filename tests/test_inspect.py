@@ -1,0 +1,311 @@
+"""``dwmp inspect episode``: recordings read back with the Rerun SDK, open-loop imagination over
+an episode, the web viewer, and the refusals (one line, exit 2, nothing written)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli.main import app
+from dwmp_data import rerun_episode as rre
+from dwmp_data.sampler import read_dataset_episode
+from dwmp_data.spec import JOINT_GROUPS, PRIVILEGED, STATE, wire_signature
+from dwmp_models import inspect as mi
+from dwmp_models.checkpoint import load_checkpoint, load_world_model, save_checkpoint
+from dwmp_models.evaluate import EvalConfig
+from dwmp_models.imagination import episode_batch, imagine_episode
+from dwmp_models.pretrain import PretrainConfig, pretrain
+from dwmp_models.world_model import WorldModelConfig, build_world_model
+
+SMALL = dict(latent_dim=4, deter_dim=32, hidden=32, channels=(4, 8, 8, 8))
+RERUN = Path(sys.executable).with_name("rerun")
+EPISODE, CONTEXT, HORIZON = 0, 6, 10
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_dataset, tmp_path_factory):
+    """Tiny dwmp and dreamer models pretrained for 2 steps."""
+    root = tmp_path_factory.mktemp("inspect_runs")
+    cfg = PretrainConfig(steps=2, batch=2, seq_len=8, val_every=100, ckpt_every=100, log_every=1, val_fraction=0.5)
+    ev = EvalConfig(context=2, horizon=2, windows=1, val_fraction=0.5)
+    for kind in ("dwmp", "dreamer"):
+        pretrain(tiny_dataset, root / kind, WorldModelConfig(kind=kind, **SMALL), cfg, ev, log=lambda *_: None)
+    return root
+
+
+def invoke(*args):
+    r = CliRunner().invoke(app, ["inspect", "episode", *map(str, args)])
+    return r.exit_code, " ".join(r.output.split())
+
+
+def read_rrd(path: Path) -> dict[str, list]:
+    """Chunks per entity path (leading slash dropped), the recording store only."""
+    from rerun.chunk import RrdReader
+
+    out = defaultdict(list)
+    for c in RrdReader(str(path)).stream().to_chunks():
+        out[c.entity_path.lstrip("/")].append(c)
+    return out
+
+
+def temporal(chunks: list, column: str) -> tuple[np.ndarray, list]:
+    """(frame indices, values of ``column``) over an entity's non-static rows, sorted by frame."""
+    frames, values = [], []
+    for c in chunks:
+        rb = c.to_record_batch()
+        if c.is_static or column not in rb.schema.names:
+            continue
+        frames += rb.column("frame").to_pylist()
+        values += rb.column(column).to_pylist()
+    order = np.argsort(frames, kind="stable")
+    return np.asarray(frames)[order], [values[i] for i in order]
+
+
+def depth_images(chunks: list, shape) -> tuple[np.ndarray, np.ndarray]:
+    frames, blobs = temporal(chunks, "DepthImage:buffer")
+    return frames, np.stack([np.frombuffer(bytes(b[0]), "<u2").reshape(shape) for b in blobs])
+
+
+def static_value(chunks: list, column: str):
+    for c in chunks:
+        rb = c.to_record_batch()
+        if c.is_static and column in rb.schema.names:
+            return rb.column(column).to_pylist()[0]
+    raise KeyError(column)
+
+
+def blueprint_views(path: Path) -> dict[str, str | None]:
+    """Display name -> origin of every view and container in the recording's blueprint."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    (bp,) = reader.blueprints()
+    out = {}
+    for c in reader.stream(store=bp).to_chunks():
+        rb = c.to_record_batch()
+        names = [n for n in rb.schema.names if n.endswith(":display_name")]
+        if names:
+            origin = [n for n in rb.schema.names if n.endswith(":space_origin")]
+            out[rb.column(names[0]).to_pylist()[0][0]] = rb.column(origin[0]).to_pylist()[0][0] if origin else None
+    return out
+
+
+def verify(path: Path) -> None:
+    r = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+RAW_ENTITIES = {rre.DEPTH_TRUTH, rre.REWARD, rre.RETURN, rre.METADATA, rre.FLOOR, rre.TARGET_POINT, rre.TRAJECTORY,
+                rre.ROBOT, rre.CAMERA, rre.PINHOLE, rre.DEPTH_POINTS, "proprio/lin_vel_b", "proprio/target_h",
+                *(f"{root}/{g}" for root in ("proprio/joint_pos", "proprio/joint_vel", "action/joint_target") for g in JOINT_GROUPS)}  # fmt: skip
+
+
+def test_raw_episode_recording(tiny_dataset, tmp_path):
+    out = tmp_path / "raw.rrd"
+    code, text = invoke("--dataset", tiny_dataset, "--episode", EPISODE, "--save", out)
+    assert code == 0, text
+    assert f"rerun {out}" in text
+    verify(out)
+    ent = read_rrd(out)
+    assert RAW_ENTITIES <= set(ent), RAW_ENTITIES - set(ent)
+    assert not any(p.startswith(("depth/reconstruction", "prediction", "imagination_error")) for p in ent)
+    ep = read_dataset_episode(tiny_dataset, EPISODE)
+    T = len(ep)
+    # Stored depth pixels round-trip exactly, on the frame timeline, as millimetres.
+    frames, imgs = depth_images(ent[rre.DEPTH_TRUTH], ep.depth_mm.shape[1:])
+    assert np.array_equal(frames, np.arange(T)) and np.array_equal(imgs, ep.depth_mm)
+    assert static_value(ent[rre.DEPTH_TRUTH], "DepthImage:meter") == [1000.0]
+    # Plots carry the wire-format values, the time timeline is in seconds at 50 Hz.
+    fr, vals = temporal(ent["proprio/joint_pos/left_leg"], "Scalars:scalars")
+    cols = [STATE.slices["joint_pos"].start + i for i in range(len(JOINT_GROUPS["left_leg"]))]
+    assert np.allclose(np.array(vals), ep.state[:, cols], atol=1e-6)
+    rb = next(c for c in ent[rre.REWARD] if not c.is_static).to_record_batch()
+    assert rb.column("time").cast("int64").to_numpy()[1] == 20_000_000  # frame 1 at 20 ms
+    # Markers where the episode ends; the camera moves with the robot; the target is where stored.
+    assert temporal(ent[rre.DONE], "Scalars:scalars")[0].tolist() == np.flatnonzero(ep.done).tolist()
+    assert len(temporal(ent[rre.CAMERA], "Transform3D:translation")[0]) == T
+    fr, pts = temporal(ent[rre.TARGET_POINT], "Points3D:positions")
+    assert np.allclose(pts[0][0], PRIVILEGED.get(ep.privileged[0], "target_w"), atol=1e-6)
+    fr, pts = temporal(ent[rre.DEPTH_POINTS], "Points3D:positions")
+    assert 0 < len(fr) < T and all(len(p) > 100 for p in pts)  # one cloud per 10 Hz camera frame
+    floor = np.concatenate([np.array(p) for p in pts])
+    assert np.percentile(floor[:, 2], 5) == pytest.approx(0.0, abs=0.05)  # the floor lands at z = 0
+    doc = static_value(ent[rre.METADATA], "TextDocument:text")[0]
+    assert doc.startswith("# ") and "| outcome | success |" in doc and "matches the stored primitives" in doc
+    views = blueprint_views(out)
+    assert views["scene"] == rre.WORLD and views["depth (stored)"] == rre.DEPTH_TRUTH and "joint positions" in views
+
+
+def test_model_recording(tiny_dataset, runs, tmp_path):
+    out = tmp_path / "model.rrd"
+    code, text = invoke("--dataset", tiny_dataset, "--episode", EPISODE, "--checkpoint", runs / "dwmp",
+                        "--context", CONTEXT, "--horizon", HORIZON, "--save", out)  # fmt: skip
+    assert code == 0, text
+    assert "open-loop depth MSE" in text
+    verify(out)
+    ent = read_rrd(out)
+    model = {mi.RECON, mi.OPENLOOP, mi.ROLLING, *(f"{mi.ERROR}/{m}" for m in mi.MODES), f"{mi.PRED}/error/joint_pos",
+             *(f"{mi.PRED}/error/{q}/{m}" for q in ("depth_mse", "prop_mse") for m in mi.MODES),
+             *(f"{mi.PRED}/{m}/joint_pos/{g}" for m in ("rolling", "openloop") for g in JOINT_GROUPS),
+             f"{mi.HORIZON}/depth/model", f"{mi.HORIZON}/depth/copy_last", f"{mi.HORIZON}/proprio/model", mi.MODEL_META}  # fmt: skip
+    assert RAW_ENTITIES | model <= set(ent), (RAW_ENTITIES | model) - set(ent)
+    ep = read_dataset_episode(tiny_dataset, EPISODE)
+    T, shape = len(ep), ep.depth_mm.shape[1:]
+    assert np.array_equal(depth_images(ent[rre.DEPTH_TRUTH], shape)[1], ep.depth_mm)
+    # The reconstruction covers every frame; imagination starts only after the context.
+    assert np.array_equal(depth_images(ent[mi.RECON], shape)[0], np.arange(T))
+    ol, _ = depth_images(ent[mi.OPENLOOP], shape)
+    assert np.array_equal(ol, np.arange(CONTEXT, CONTEXT + HORIZON))
+    roll, _ = depth_images(ent[mi.ROLLING], shape)
+    assert np.array_equal(roll, np.arange(CONTEXT + HORIZON - 1, T))
+    for path in ent:
+        if "openloop" in path or "rolling" in path or path == f"{mi.PRED}/error/joint_pos":
+            frames = [f for c in ent[path] if not c.is_static for f in c.to_record_batch().column("frame").to_pylist()]
+            assert min(frames) >= CONTEXT, path
+    cleared, _ = temporal(ent[mi.OPENLOOP], "Clear:is_recursive")
+    assert cleared.tolist() == [CONTEXT + HORIZON]  # the open-loop view goes blank after its span
+    # The blueprint lays the depth modes out side by side and opens on the joint positions.
+    views = blueprint_views(out)
+    for origin in (rre.DEPTH_TRUTH, mi.RECON, mi.OPENLOOP, mi.ROLLING, f"{mi.ERROR}/rolling", f"/{mi.HORIZON}/depth", rre.WORLD):
+        assert origin in views.values(), (origin, views)
+    assert {"joint positions", "model errors", "metadata"} <= set(views)
+    # The error-vs-horizon bars are the model's k-step errors, one per k = 1..horizon.
+    model, norm, _ = load_world_model(runs / "dwmp")
+    im = imagine_episode(model, episode_batch(ep, norm), CONTEXT, HORIZON)
+    for path, want in (("depth/model", im.depth_mse_k), ("depth/copy_last", im.copy_last_mse_k), ("proprio/model", im.prop_mse_k)):
+        bars = static_value(ent[f"{mi.HORIZON}/{path}"], "BarChart:values")[0]
+        assert bars["shape"] == [HORIZON] and np.allclose(bars["buffer"], want, rtol=1e-4), path
+
+
+@pytest.mark.parametrize("kind", ["dwmp", "dreamer"])
+def test_imagination_over_an_episode_is_open_loop(kind, tiny_dataset, runs):
+    """Observations after a prediction's start cannot change it: perturbing frames from t0 on
+    leaves the open-loop rollout and every rolling prediction started before t0 bit-identical."""
+    model, norm, _ = load_world_model(runs / kind)
+    ep = read_dataset_episode(tiny_dataset, EPISODE)
+    torch.manual_seed(0)
+    im = imagine_episode(model, episode_batch(ep, norm), CONTEXT, HORIZON)
+    T = len(ep)
+    assert im.openloop_depth.shape == (HORIZON, *ep.depth_mm.shape[1:])
+    assert im.rolling_depth.shape[0] == T - CONTEXT - HORIZON + 1 == len(im.rolling_frames)
+    # The first rolling prediction saw what the open-loop rollout saw: frames [0, context).
+    assert np.allclose(im.rolling_depth[0], im.openloop_depth[-1], atol=1e-5)
+    assert np.allclose(im.rolling_prop[0], im.openloop_prop[-1], atol=1e-4)
+
+    t0 = CONTEXT + 15
+    ep.state[t0:] += 3.0
+    ep.target[t0:] -= 2.0
+    ep.depth_mm[t0:] = 3000 - ep.depth_mm[t0:]
+    im2 = imagine_episode(model, episode_batch(ep, norm), CONTEXT, HORIZON)
+    assert np.array_equal(im.openloop_depth, im2.openloop_depth) and np.array_equal(im.openloop_prop, im2.openloop_prop)
+    before = im.rolling_frames < t0 + HORIZON  # started at s = t - horizon < t0
+    assert before.sum() > 0 and (~before).sum() > 0
+    assert np.array_equal(im.rolling_depth[before], im2.rolling_depth[before])
+    assert np.array_equal(im.rolling_prop[before], im2.rolling_prop[before])
+    assert np.array_equal(im.recon_depth[:t0], im2.recon_depth[:t0])
+    assert not np.array_equal(im.rolling_depth[~before], im2.rolling_depth[~before])  # later starts do see it
+    # Perturbing the context does change the open-loop rollout.
+    ep.depth_mm[: CONTEXT] = 0
+    assert not np.array_equal(imagine_episode(model, episode_batch(ep, norm), CONTEXT, HORIZON).openloop_depth, im.openloop_depth)
+
+
+def test_vae_shows_its_reconstruction_only(tiny_dataset, runs, tmp_path):
+    """A model without a prior (the per-frame VAE) gets the reconstruction and no imagination."""
+    ck = load_checkpoint(runs / "dwmp")
+    cfg = WorldModelConfig(kind="vae", **SMALL)
+    save_checkpoint(tmp_path / "vae.pt", dict(ck, model_config=cfg.to_dict(), model=build_world_model(cfg).state_dict()))
+    out = tmp_path / "vae.rrd"
+    code, text = invoke("--dataset", tiny_dataset, "--episode", 0, "--checkpoint", tmp_path / "vae.pt", "--save", out)
+    assert code == 0 and "reconstruction only" in text, text
+    ent = read_rrd(out)
+    assert mi.RECON in ent and mi.OPENLOOP not in ent and mi.ROLLING not in ent
+
+
+def _no_file(tmp_path, *args) -> tuple[int, str]:
+    out = tmp_path / "refused.rrd"
+    code, text = invoke(*args, "--save", out)
+    assert code == 2, text
+    assert "Traceback" not in text and text.startswith("error:") and not out.exists()
+    assert not list(tmp_path.glob(".refused*")), "no partial file either"
+    return code, text
+
+
+def test_refusals_are_one_line_and_write_nothing(tiny_dataset, runs, tmp_path):
+    ds = ("--dataset", tiny_dataset)
+    assert "has no episode 9 (it holds episodes 0..3)" in _no_file(tmp_path, *ds, "--episode", 9)[1]
+    long = ("--context", 8, "--horizon", 5000)
+    assert "must fit in it" in _no_file(tmp_path, *ds, "--episode", 0, "--checkpoint", runs / "dwmp", *long)[1]
+    assert "no checkpoint" in _no_file(tmp_path, *ds, "--episode", 0, "--checkpoint", tmp_path / "none")[1]
+    # A checkpoint of another wire format: another depth size (the dataset is 64x64) ...
+    ck = load_checkpoint(runs / "dwmp")
+    cfg = WorldModelConfig(kind="dwmp", depth_shape=(32, 32), **SMALL)
+    save_checkpoint(tmp_path / "d32.pt", dict(ck, model_config=cfg.to_dict(), wire=wire_signature((32, 32)),
+                                              model=build_world_model(cfg).state_dict()))  # fmt: skip
+    text = _no_file(tmp_path, *ds, "--episode", 0, "--checkpoint", tmp_path / "d32.pt")[1]
+    assert "wire format" in text and "(32, 32)" in text and "(64, 64)" in text
+    # ... or other slot names.
+    save_checkpoint(tmp_path / "wire.pt", dict(ck, wire="0000"))
+    assert "wire format" in _no_file(tmp_path, *ds, "--episode", 0, "--checkpoint", tmp_path / "wire.pt")[1]
+    # A dataset without a feature the episode is read with, with and without a checkpoint.
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_dataset / "meta", broken / "meta")
+    info = json.loads((broken / "meta" / "info.json").read_text())
+    del info["features"]["observation.privileged"]
+    (broken / "meta" / "info.json").write_text(json.dumps(info))
+    for extra in ((), ("--checkpoint", runs / "dwmp")):
+        assert "lacks the feature(s) ['observation.privileged']" in _no_file(tmp_path, "--dataset", broken, "--episode", 0, *extra)[1]
+    assert "choose one of" in invoke(*ds, "--episode", 0, "--spawn", "--serve")[1]
+    with socket.socket() as busy:
+        busy.bind(("0.0.0.0", 0))
+        busy.listen()
+        code, text = invoke(*ds, "--episode", 0, "--serve", "--grpc-port", busy.getsockname()[1])
+        assert code == 2 and f"port {busy.getsockname()[1]} is in use" in text, text
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_prints_the_web_viewer_address(tiny_dataset):
+    web, grpc = _free_port(), _free_port()
+    cmd = [sys.executable, "-m", "cli.main", "inspect", "episode", "--dataset", str(tiny_dataset), "--episode", "0",
+           "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]  # fmt: skip
+    env = dict(os.environ, COLUMNS="300")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            cwd=Path(__file__).parents[1])  # fmt: skip
+    try:
+        deadline, seen = time.monotonic() + 120, ""
+        while time.monotonic() < deadline and "serving" not in seen:
+            line = proc.stdout.readline()
+            if not line and proc.poll() is not None:
+                break
+            seen += line
+        m = re.search(r"(http://localhost:(\d+)/\?url=\S+)", seen)
+        assert m, seen
+        assert int(m.group(2)) == web and f"{grpc}" in m.group(1)
+        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
+        assert "rerun" in page.lower()
+        assert proc.poll() is None  # still serving
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
