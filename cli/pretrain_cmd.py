@@ -9,7 +9,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from cli.common import console, friendly, out, write_json_atomic
-from dwmp_models.evaluate import EvalConfig
 
 
 def _csv(text: str | None) -> tuple[str, ...] | None:
@@ -55,6 +54,7 @@ def pretrain_command(
     Ctrl-C (or SIGTERM) stops at the next step boundary with a checkpoint; --resume continues to
     the same result as an uninterrupted run. Runs under `torchrun --nproc-per-node N` as DDP.
     """
+    from dwmp_models.evaluate import EvalConfig
     from dwmp_models.pretrain import PretrainConfig, pretrain
     from dwmp_models.world_model import WorldModelConfig
 
@@ -105,7 +105,7 @@ def eval_wm_command(
     """Reconstruction and prediction metrics of a world model, per scene split (and family)."""
     from dwmp_data.sampler import FrameStore
     from dwmp_models.checkpoint import load_world_model
-    from dwmp_models.evaluate import HORIZONS, evaluate
+    from dwmp_models.evaluate import HORIZONS, EvalConfig, evaluate
 
     model, norm, ck = load_world_model(checkpoint)
     store = FrameStore.open(dataset, log=console.print)
@@ -119,15 +119,15 @@ def eval_wm_command(
     if hasattr(model, "koopman"):
         result["koopman_spectrum"] = model.koopman.spectrum()
     hs = [k for k in HORIZONS if k <= horizon]
-    cols = ["depth_mse", *[f"openloop_mse@{k}" for k in hs], f"copy_last_mse@{hs[-1]}", *[f"koopman_mse@{k}" for k in (1, hs[-1])]]
-    cols = [c for c in dict.fromkeys(cols) if any(c in m for m in res.values())]
+    rows = ["depth_mse", *[f"openloop_mse@{k}" for k in hs], *[f"copy_last_mse@{k}" for k in hs],
+            *[f"koopman_mse@{k}" for k in hs], *[f"prop_pred_mse@{k}" for k in hs]]  # fmt: skip
+    rows = [r for r in rows if any(r in m for m in res.values())]
     t = Table(title=f"{result['model']} @ step {result['step']} on {dataset} ({part})")
-    t.add_column("group")
-    t.add_column("windows", justify="right")
-    for c in cols:
-        t.add_column(c, justify="right")
-    for g, m in res.items():
-        t.add_row(g, str(m["windows"]), *[f"{m[c]:.5f}" if c in m else "-" for c in cols])
+    t.add_column("metric")
+    for g in res:
+        t.add_column(f"{g} ({res[g]['windows']} win)", justify="right")
+    for r in rows:
+        t.add_row(r, *[f"{res[g][r]:.5f}" if r in res[g] else "-" for g in res])
     out.print(t)
     if "koopman_spectrum" in result:
         sp = result["koopman_spectrum"]
