@@ -8,12 +8,19 @@ on the number of workers.
 
 Simulation runs in worker processes (no GIL between envs; measured faster here than a thread
 pool, see benchmarks/RESULTS.md); finished episodes come back in plan order and the writer in the
-main process stores them while the workers simulate on.
+main process stores them while the workers simulate on. Episodes travel through files, not the
+pool's pipe: a 4 MB episode sent through a pipe blocks its worker until the parent's result thread
+has drained it, 64 KB per GIL switch while the writer holds the GIL (measured: one worker then
+simulated at 0.68x its free speed).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import pickle
+import shutil
+import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -72,38 +79,62 @@ def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> 
 _WORKER: dict = {}
 
 
-def _worker_init(policy_factory: Callable[[], Policy], env_cfg: EnvConfig, phase: str) -> None:
+def _worker_init(policy_factory: Callable[[], Policy], env_cfg: EnvConfig, phase: str, handoff: str) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
-    _WORKER.update(env=G1ObstacleEnv(env_cfg), policy=policy_factory(), phase=phase)
+    _WORKER.update(env=G1ObstacleEnv(env_cfg), policy=policy_factory(), phase=phase, handoff=handoff)
 
 
-def _worker_run(item: PlanItem) -> EpisodeData:
-    return simulate(item, _WORKER["env"], _WORKER["policy"], _WORKER["phase"])
+def _worker_run(item: PlanItem) -> str:
+    ep = simulate(item, _WORKER["env"], _WORKER["policy"], _WORKER["phase"])
+    path = os.path.join(_WORKER["handoff"], f"{item.index}.pkl")
+    with open(path + ".tmp", "wb") as f:
+        pickle.dump(ep, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(path + ".tmp", path)
+    return path
+
+
+def _take(path: str) -> EpisodeData:
+    with open(path, "rb") as f:
+        ep = pickle.load(f)
+    os.unlink(path)
+    return ep
 
 
 def run_plan(
     items: list[PlanItem], policy_factory: Callable[[], Policy], env_cfg: EnvConfig, workers: int, phase: str = "teacher"
 ) -> Iterator[EpisodeData]:
-    """Yield recorded episodes in plan order. ``workers=0`` simulates inline (no processes)."""
+    """Recorded episodes in plan order. ``workers=0`` simulates inline (no processes).
+
+    The workers start at once, not at the first ``next()``: they simulate while the caller opens
+    its dataset (importing lerobot alone takes ~3 s). Closing the iterator stops them."""
     if phase not in PHASES:
         raise ValueError(f"unknown phase {phase!r}; choose from {PHASES}")
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
     if workers == 0:
         env, policy = G1ObstacleEnv(env_cfg), policy_factory()
-        for item in items:
-            yield simulate(item, env, policy, phase)
-        return
+        return (simulate(item, env, policy, phase) for item in items)
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked ONNX / torch thread state
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(policy_factory, env_cfg, phase))
-    try:
-        yield from pool.imap(_worker_run, items, chunksize=1)
-        pool.close()
-    finally:
-        pool.terminate()
-        pool.join()
+    handoff = tempfile.mkdtemp(prefix="dwmp-collect-")
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(policy_factory, env_cfg, phase, handoff))
+    results = pool.imap(_worker_run, items, chunksize=1)
+
+    def drain() -> Iterator[EpisodeData]:
+        try:
+            yield None  # primed below, so that close() (or garbage collection) always stops the pool
+            for path in results:
+                yield _take(path)
+            pool.close()
+        finally:
+            pool.terminate()
+            pool.join()
+            shutil.rmtree(handoff, ignore_errors=True)
+
+    episodes = drain()
+    next(episodes)
+    return episodes
 
 
 # ------------------------------------------------------------------ into a dataset
@@ -158,19 +189,18 @@ def collect_to_dataset(plan: CollectPlan, episodes: int, policy_factory: Callabl
     if resume and not path.exists():
         raise FileNotFoundError(f"--resume: {path} does not exist (drop --resume to create it)")
     probe_id = policy_factory().policy_id if resume else None
-    writer = EpisodeWriter(path, repo_id, "resume" if resume else "create", checkpoint_s, log=log)
-    try:
-        items = pending_items(plan, episodes, episode_table(path) if resume else [], probe_id)
-    except ValueError:
-        writer.close()
-        raise
+    # Checks and crash recovery first; lerobot is opened once the workers are simulating.
+    writer = EpisodeWriter(path, repo_id, "resume" if resume else "create", checkpoint_s, log=log, lazy=True)
+    items = pending_items(plan, episodes, episode_table(path) if resume else [], probe_id)
     skipped = episodes - len(items)
     if on_start is not None:
         on_start(skipped)
     written = frames = 0
+    simulated = run_plan(items, policy_factory, env_cfg, workers, phase)
     with StopRequest(on_request=lambda: log("stopping after the episode being simulated; it will be kept")) as stop:
         try:
-            for ep in run_plan(items, policy_factory, env_cfg, workers, phase):
+            writer.open()
+            for ep in simulated:
                 writer.write(ep)
                 written += 1
                 frames += len(ep)
@@ -179,6 +209,7 @@ def collect_to_dataset(plan: CollectPlan, episodes: int, policy_factory: Callabl
                 if stop.requested:
                     break
         finally:
+            simulated.close()
             writer.close()
     interrupted = stop.requested and written < len(items)
     return CollectResult(written, skipped, frames, interrupted, writer.stats.write_s)

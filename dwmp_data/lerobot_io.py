@@ -188,21 +188,44 @@ class _TiffTemplate:
 
     def __init__(self, stock):
         self.stock = stock
-        self.templates: dict[tuple, tuple[bytes, bytes] | None] = {}
+        self.templates: dict[tuple, tuple[bytes, bytes, tuple] | None] = {}  # -> head, tail, read-back shape
 
-    def _learn(self, shape: tuple, dtype) -> tuple[bytes, bytes] | None:
+    def _learn(self, shape: tuple, dtype) -> tuple[bytes, bytes, tuple] | None:
         import tempfile
+
+        from lerobot.datasets.io_utils import load_image_as_numpy
 
         probe = (np.arange(int(np.prod(shape))) % 65521).astype(dtype).reshape(shape)
         with tempfile.TemporaryDirectory() as d:
             f = Path(d) / "probe.tiff"
             self.stock(probe, f)
             data = f.read_bytes()
+            back = load_image_as_numpy(str(f), channel_first=False)  # what lerobot reads back
         raw = probe.tobytes()
         i = data.find(raw)
-        if i < 0 or data.count(raw) != 1:
+        if i < 0 or data.count(raw) != 1 or back.dtype != probe.dtype or not np.array_equal(back.ravel(), probe.ravel()):
             return None
-        return data[:i], data[i + len(raw):]
+        return data[:i], data[i + len(raw):], back.shape
+
+    def read(self, fpath: str, dtype=np.float32, channel_first: bool = True) -> np.ndarray:
+        """lerobot's ``load_image_as_numpy`` for files this template wrote (its per-episode image
+        statistics read ~100 frames back through PIL); anything else goes to the stock reader."""
+        from lerobot.datasets.io_utils import load_image_as_numpy
+
+        if str(fpath).endswith((".tif", ".tiff")):
+            data = Path(fpath).read_bytes()
+            for (shape, dt), tpl in self.templates.items():
+                if tpl is None:
+                    continue
+                head, tail, out_shape = tpl
+                n = int(np.prod(shape)) * np.dtype(dt).itemsize
+                if len(data) == len(head) + n + len(tail) and data.startswith(head) and data.endswith(tail):
+                    img = np.frombuffer(data, dtype=dt, count=n // np.dtype(dt).itemsize, offset=len(head))
+                    img = img.reshape(out_shape).copy()
+                    if channel_first:  # the stock reader's layout rule
+                        img = img[np.newaxis, ...] if img.ndim == 2 else np.transpose(img, (2, 0, 1))
+                    return img
+        return load_image_as_numpy(fpath, dtype=dtype, channel_first=channel_first)
 
     def __call__(self, image, fpath, compress_level: int = 1):
         fpath = Path(fpath)
@@ -225,20 +248,27 @@ _TIFF: _TiffTemplate | None = None
 
 @contextlib.contextmanager
 def lerobot_fast_paths():
-    """Both fixes around one episode's writing: batched image embedding and template TIFFs. The
-    files, data and schema written are the same as stock lerobot's (tested)."""
+    """Four fixes around one episode's writing: batched image embedding, template TIFFs written
+    and read back (for the image statistics), and no content hash of each in-memory episode
+    table (``datasets`` pickles the whole table to fingerprint it, a cache key nothing uses here:
+    lerobot writes the table to parquet). The files, data, statistics and schema written are the
+    same as stock lerobot's (tested)."""
     global _TIFF
+    import datasets.arrow_dataset as arrow_mod
+    import lerobot.datasets.compute_stats as stats_mod
     import lerobot.datasets.dataset_writer as writer_mod
+    from datasets.fingerprint import generate_random_fingerprint
 
-    stock = writer_mod.write_image
-    if _TIFF is None or _TIFF.stock is not stock:
-        _TIFF = _TiffTemplate(stock)
-    writer_mod.write_image = _TIFF
+    stock = writer_mod.write_image, stats_mod.load_image_as_numpy, arrow_mod.generate_fingerprint
+    if _TIFF is None or _TIFF.stock is not stock[0]:
+        _TIFF = _TiffTemplate(stock[0])
+    writer_mod.write_image, stats_mod.load_image_as_numpy = _TIFF, _TIFF.read
+    arrow_mod.generate_fingerprint = lambda dataset: generate_random_fingerprint()
     try:
         with batched_image_embedding():
             yield
     finally:
-        writer_mod.write_image = stock
+        writer_mod.write_image, stats_mod.load_image_as_numpy, arrow_mod.generate_fingerprint = stock
 
 # ---------------------------------------------------------------- checkpoints
 _SNAPSHOT = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
@@ -337,34 +367,48 @@ class EpisodeWriter:
     """
 
     def __init__(self, path: Path, repo_id: str, mode: str = "create", checkpoint_s: float = 10.0,
-                 depth_shape: tuple[int, int] = DEPTH_SHAPE, log=print):  # fmt: skip
+                 depth_shape: tuple[int, int] = DEPTH_SHAPE, log=print, lazy: bool = False):  # fmt: skip
+        """Checks (and crash recovery) happen here; ``lazy`` defers opening lerobot to
+        :meth:`open` or the first write, so a caller can start work meanwhile."""
         self.path, self.repo_id, self.checkpoint_s, self.log = Path(path), repo_id, checkpoint_s, log
-        self.depth_shape = depth_shape
+        self.depth_shape, self.mode = depth_shape, mode
         self.stats = WriterStats()
-        LeRobotDataset = _lerobot()
+        self.ds, self._dirty = None, False
         if mode == "create":
             if self.path.exists():
                 raise DatasetError(f"{self.path} already exists; pass --resume to continue it, or choose another --repo-id")
-            self.ds = LeRobotDataset.create(repo_id, fps=CONTROL_HZ, features=dataset_features(depth_shape),
-                                            root=self.path, robot_type=ROBOT_TYPE, use_videos=False,
-                                            video_backend="pyav")  # fmt: skip
-            self.ds.finalize()  # an empty but valid dataset: the first checkpoint
-            write_checkpoint(self.path)
         elif mode == "resume":
             check_schema(self.path, depth_shape)
             if needs_recovery(self.path):
                 recover(self.path, log)
         else:
             raise ValueError(f"mode must be 'create' or 'resume', got {mode!r}")
-        self.ds = LeRobotDataset.resume(repo_id, root=self.path, video_backend="pyav")
+        if not lazy:
+            self.open()
+
+    def open(self) -> None:
+        if self.ds is not None:
+            return
+        LeRobotDataset = _lerobot()
+        if self.mode == "create":
+            if self.path.exists():
+                raise DatasetError(f"{self.path} appeared while this writer was starting; nothing was written to it")
+            ds = LeRobotDataset.create(self.repo_id, fps=CONTROL_HZ, features=dataset_features(self.depth_shape),
+                                       root=self.path, robot_type=ROBOT_TYPE, use_videos=False,
+                                       video_backend="pyav")  # fmt: skip
+            ds.finalize()  # an empty but valid dataset: the first checkpoint
+            write_checkpoint(self.path)
+        self.ds = LeRobotDataset.resume(self.repo_id, root=self.path, video_backend="pyav")
         self._dirty = False
         self._last_ck = time.monotonic()
 
     @property
     def total_episodes(self) -> int:
+        self.open()
         return self.ds.meta.total_episodes
 
     def write(self, ep: EpisodeData) -> None:
+        self.open()
         t0 = time.perf_counter()
         m = ep.meta
         if m.phase not in PHASES:
@@ -404,6 +448,7 @@ class EpisodeWriter:
         self.stats.checkpoints += 1
 
     def close(self) -> None:
+        self.open()  # a lazy writer closed before its first episode still leaves a valid, empty dataset
         self.ds.finalize()
         write_checkpoint(self.path)
         shutil.rmtree(self.path / "images", ignore_errors=True)

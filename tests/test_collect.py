@@ -51,7 +51,7 @@ def test_stock_lerobot_reads_what_was_simulated(tiny_dataset):
 
 
 def test_batched_embedding_writes_the_same_data_as_stock(tmp_path, g1_assets, monkeypatch):
-    """The lerobot performance fix must not change the data or the schema of the files."""
+    """The lerobot performance fixes must not change the data, statistics or schema of the files."""
     import contextlib
     import json
 
@@ -78,10 +78,16 @@ def test_batched_embedding_writes_the_same_data_as_stock(tmp_path, g1_assets, mo
 
     assert hf_meta(f) == hf_meta(s)
     assert pq.read_schema(f).remove_metadata().equals(pq.read_schema(s).remove_metadata())
+    # per-episode statistics (depth ones from frames read back from disk) and the dataset's
+    ep_f, ep_s = (pq.read_table(tmp_path / n / "meta/episodes/chunk-000/file-000.parquet") for n in ("fixed", "stock"))
+    assert any(c.startswith(f"stats/{DEPTH_KEY}/") for c in ep_f.column_names)
+    assert ep_f.equals(ep_s)
+    assert (tmp_path / "fixed/meta/stats.json").read_text() == (tmp_path / "stock/meta/stats.json").read_text()
 
 
 def test_template_tiff_is_byte_identical_to_pil(tmp_path):
     from lerobot.datasets.image_writer import write_image
+    from lerobot.datasets.io_utils import load_image_as_numpy
 
     from dwmp_data.lerobot_io import _TiffTemplate
 
@@ -93,6 +99,10 @@ def test_template_tiff_is_byte_identical_to_pil(tmp_path):
             write_image(img, tmp_path / f"stock{k}.tiff")
             fast(img, tmp_path / f"fast{k}.tiff")
             assert (tmp_path / f"fast{k}.tiff").read_bytes() == (tmp_path / f"stock{k}.tiff").read_bytes(), shape
+            for cf in (True, False):  # and reads back what lerobot's own reader returns
+                want = load_image_as_numpy(str(tmp_path / f"stock{k}.tiff"), dtype=np.uint8, channel_first=cf)
+                got = fast.read(str(tmp_path / f"fast{k}.tiff"), dtype=np.uint8, channel_first=cf)
+                assert got.dtype == want.dtype and np.array_equal(got, want), (shape, cf)
     assert fast.templates and all(t is not None for t in fast.templates.values())
     fast(np.zeros((4, 4, 3), np.uint8), tmp_path / "rgb.png")  # anything else goes to the stock writer
     assert (tmp_path / "rgb.png").read_bytes()[:4] == b"\x89PNG"

@@ -123,3 +123,28 @@ def test_reward_terms():
     assert task_reward(cfg, 2.0, 1.9, False, False) == pytest.approx(cfg.w_progress * 0.1 + cfg.w_alive)
     assert task_reward(cfg, 1.0, 1.0, True, False) == pytest.approx(cfg.w_alive - cfg.w_contact)
     assert task_reward(cfg, 1.0, 1.0, False, True) == pytest.approx(cfg.w_alive + cfg.w_success)
+
+
+def test_physics_is_identical_without_the_visual_meshes(g1_assets):
+    """The simulation drops the link meshes for speed; contacts, masses and motion must not change."""
+    scene = make_scene("bar", "seen", 4)
+    models = [build_model(scene, visual_meshes=v) for v in (True, False)]
+    full, lean = models
+    assert lean.nmesh == 0 and full.nmesh > 0 and lean.nbody == full.nbody
+    np.testing.assert_array_equal(full.body_mass, lean.body_mass)
+    np.testing.assert_array_equal(full.body_inertia, lean.body_inertia)
+    rng = np.random.default_rng(0)
+    ctrl = DEFAULT_JOINT_POS + 0.3 * rng.standard_normal((300, len(DEFAULT_JOINT_POS)))
+    traj = []
+    for m in models:
+        d = mujoco.MjData(m)
+        d.qpos[2] = 0.8
+        d.qpos[3] = 1.0
+        out = []
+        for u in ctrl:  # flail for 1.5 s: the robot falls and hits the floor
+            d.ctrl[:] = u
+            mujoco.mj_step(m, d)
+            out.append(d.qpos.copy())
+        assert d.ncon > 0
+        traj.append(np.array(out))
+    np.testing.assert_array_equal(traj[0], traj[1])

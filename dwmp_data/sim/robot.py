@@ -68,11 +68,13 @@ def camera_quat() -> np.ndarray:
     return look
 
 
-@functools.lru_cache(maxsize=2)
-def _base_spec_xml(policy: str) -> str:
+@functools.lru_cache(maxsize=4)
+def _base_spec_xml(policy: str, visual_meshes: bool = False) -> str:
     """The edited robot + floor + camera, as MJCF text (cached; each scene starts from a copy)."""
     spec = mujoco.MjSpec.from_file(str(assets.g1_xml_path()))
     spec.option.timestep = PHYSICS_DT
+    if not visual_meshes:
+        _drop_visual_meshes(spec)
     gains = policy_gains(policy)
     for g in spec.geoms:
         if g.contype or g.conaffinity:
@@ -99,6 +101,18 @@ def _base_spec_xml(policy: str) -> str:
     return spec.to_xml()
 
 
+def _drop_visual_meshes(spec: mujoco.MjSpec) -> None:
+    """Remove the G1's 38 visual-only mesh geoms (no contacts, no mass: bodies carry explicit
+    inertials) and their meshes. Compiling their 197k vertices into BVHs took 80-160 ms per
+    scene, 40 % of collection time; physics is bit-identical without them (a test)."""
+    visual = [g for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH and not g.contype and not g.conaffinity]
+    for g in visual:
+        spec.delete(g)
+    used = {g.meshname for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH}
+    for mesh in [m for m in spec.meshes if m.name not in used]:
+        spec.delete(mesh)
+
+
 def _add_floor(spec: mujoco.MjSpec) -> None:
     floor = spec.worldbody.add_geom()
     floor.name, floor.type, floor.size = "floor", mujoco.mjtGeom.mjGEOM_PLANE, [0, 0, 0.05]
@@ -123,9 +137,10 @@ def _add_obstacles(spec: mujoco.MjSpec, scene: SceneRecord) -> None:
         g.rgba = [0.8, 0.45, 0.2, 1]
 
 
-def build_model(scene: SceneRecord | None = None, policy: str = "fastsac") -> mujoco.MjModel:
-    """Compile the G1 with the scene's obstacles (or on flat ground)."""
-    spec = mujoco.MjSpec.from_string(_base_spec_xml(policy))
+def build_model(scene: SceneRecord | None = None, policy: str = "fastsac", visual_meshes: bool = False) -> mujoco.MjModel:
+    """Compile the G1 with the scene's obstacles (or on flat ground). ``visual_meshes`` keeps the
+    link meshes, for rendering the robot; physics and depth do not need them."""
+    spec = mujoco.MjSpec.from_string(_base_spec_xml(policy, visual_meshes))
     spec.meshdir = str(assets.g1_xml_path().parent / "meshes")
     if scene is not None:
         _add_obstacles(spec, scene)
