@@ -16,6 +16,8 @@ simulated at 0.68x its free speed).
 
 from __future__ import annotations
 
+import collections
+import itertools
 import multiprocessing as mp
 import os
 import pickle
@@ -119,12 +121,18 @@ def run_plan(
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked ONNX / torch thread state
     handoff = tempfile.mkdtemp(prefix="dwmp-collect-")
     pool = ctx.Pool(workers, initializer=_worker_init, initargs=(policy_factory, env_cfg, phase, handoff))
-    results = pool.imap(_worker_run, items, chunksize=1)
+    # At most two episodes per worker in flight: no worker waits for work, and a simulation faster
+    # than the writer cannot pile episodes up on disk (or lose many to a Ctrl-C).
+    todo = iter(items)
+    flight = collections.deque(pool.apply_async(_worker_run, (it,)) for it in itertools.islice(todo, 2 * workers))
 
     def drain() -> Iterator[EpisodeData]:
         try:
             yield None  # primed below, so that close() (or garbage collection) always stops the pool
-            for path in results:
+            while flight:
+                path = flight.popleft().get()
+                for it in itertools.islice(todo, 1):
+                    flight.append(pool.apply_async(_worker_run, (it,)))
                 yield _take(path)
             pool.close()
         finally:
