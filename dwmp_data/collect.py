@@ -16,8 +16,6 @@ simulated at 0.68x its free speed).
 
 from __future__ import annotations
 
-import collections
-import itertools
 import multiprocessing as mp
 import os
 import pickle
@@ -121,18 +119,12 @@ def run_plan(
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked ONNX / torch thread state
     handoff = tempfile.mkdtemp(prefix="dwmp-collect-")
     pool = ctx.Pool(workers, initializer=_worker_init, initargs=(policy_factory, env_cfg, phase, handoff))
-    # At most two episodes per worker in flight: no worker waits for work, and a simulation faster
-    # than the writer cannot pile episodes up on disk (or lose many to a Ctrl-C).
-    todo = iter(items)
-    flight = collections.deque(pool.apply_async(_worker_run, (it,)) for it in itertools.islice(todo, 2 * workers))
+    results = pool.imap(_worker_run, items, chunksize=1)
 
     def drain() -> Iterator[EpisodeData]:
         try:
             yield None  # primed below, so that close() (or garbage collection) always stops the pool
-            while flight:
-                path = flight.popleft().get()
-                for it in itertools.islice(todo, 1):
-                    flight.append(pool.apply_async(_worker_run, (it,)))
+            for path in results:
                 yield _take(path)
             pool.close()
         finally:
