@@ -9,9 +9,8 @@ on the number of workers.
 Simulation runs in worker processes (no GIL between envs; measured faster here than a thread
 pool, see benchmarks/RESULTS.md); finished episodes come back in plan order and the writer in the
 main process stores them while the workers simulate on. Episodes travel through files, not the
-pool's pipe: a 4 MB episode sent through a pipe blocks its worker until the parent's result thread
-has drained it, 64 KB per GIL switch while the writer holds the GIL (measured: one worker then
-simulated at 0.68x its free speed).
+pool's pipe, so a worker never waits for the parent (busy writing, holding the GIL) to drain a 4 MB
+episode. Measured with one worker: 0.84-0.87x the sim-only loop with files, 0.80x through the pipe.
 """
 
 from __future__ import annotations

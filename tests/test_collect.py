@@ -78,7 +78,7 @@ def test_batched_embedding_writes_the_same_data_as_stock(tmp_path, g1_assets, mo
 
     assert hf_meta(f) == hf_meta(s)
     assert pq.read_schema(f).remove_metadata().equals(pq.read_schema(s).remove_metadata())
-    # per-episode statistics (depth ones from frames read back from disk) and the dataset's
+    # per-episode statistics (the depth ones from frames read back from disk) and meta/stats.json
     ep_f, ep_s = (pq.read_table(tmp_path / n / "meta/episodes/chunk-000/file-000.parquet") for n in ("fixed", "stock"))
     assert any(c.startswith(f"stats/{DEPTH_KEY}/") for c in ep_f.column_names)
     assert ep_f.equals(ep_s)
