@@ -17,7 +17,7 @@ export HF_HOME ?= $(CURDIR)/.cache/huggingface
 export HF_LEROBOT_HOME ?= $(CURDIR)/datasets
 export MPLBACKEND := Agg
 
-.PHONY: install assets demo test bench clean
+.PHONY: install assets demo lint test bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@if [ -z "$(PYTHON)" ]; then echo "error: Python >= 3.12 not found (install it, or run: make PYTHON=/path/to/python3.12)"; exit 1; fi
@@ -48,7 +48,11 @@ demo: assets
 	$(BIN)/dwmp inspect episode --dataset $(DEMO_DATASET) --episode 0 --checkpoint $(DEMO_RUN) --save out/demo/inspect_episode0.rrd
 	@echo "open the inspection with: $(BIN)/rerun out/demo/inspect_episode0.rrd   (or: dwmp inspect episode ... --serve)"
 
-test: assets
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+test: lint assets
 	$(BIN)/python -m pytest -q
 
 bench: assets
@@ -59,6 +63,7 @@ bench: assets
 	$(BIN)/python benchmarks/world_model_speed.py --dataset $(DEMO_DATASET)
 	$(BIN)/python benchmarks/mcap_import_speed.py
 	$(BIN)/python benchmarks/inspect_speed.py
+	$(BIN)/python benchmarks/report.py   # RESULTS.md tables from benchmarks/results/*.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache out runs/demo_wm

@@ -4,7 +4,8 @@ Builds (once, under --work) a dataset of at least --frames frames in the real fo
 teacher episodes simulated once, then written again and again through dwmp's LeRobot writer
 with new plan indices. Then times 32-step windows with depth from the sampler and from stock
 lerobot on the same dataset, and reports the sampler's resident anonymous memory (the frame
-cache is file-backed, so it is not held in RAM).
+cache is file-backed, so it is not held in RAM). Writes benchmarks/results/sampler_speed.json
+(the source of RESULTS.md's table).
 
     python benchmarks/sampler_speed.py [--frames 500000] [--work /tmp/dwmp-sampler-bench]
 """
@@ -17,9 +18,13 @@ import os
 import time
 from pathlib import Path
 
+import _record
 import numpy as np
 
-KEYS = ("observation.state", "observation.target", "observation.depth", "action", "next.reward")
+from dwmp_data.features import MODEL_KEYS as KEYS
+
+#: Issue 3's target: sampler windows/s over stock lerobot's.
+TARGET_RATIO = 100.0
 
 
 def rss_anon_mb() -> float:
@@ -55,18 +60,23 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=500_000)
     ap.add_argument("--work", type=Path, default=Path("/tmp/dwmp-sampler-bench"))
     ap.add_argument("--seconds", type=float, default=10.0)
+    _record.add_results_arg(ap, "sampler_speed")
     args = ap.parse_args()
+    clock = _record.start()
     os.environ.setdefault("HF_HOME", str(args.work / "hf"))
     path = args.work / "local" / "big"
-    if not (path / "meta" / "info.json").exists():
+    built = not (path / "meta" / "info.json").exists()
+    if built:
+        t0 = time.perf_counter()
         build(path, args.frames)
+        build_s = time.perf_counter() - t0
     from dwmp_data.lerobot_io import _lerobot
     from dwmp_data.sampler import FrameStore, WindowSampler
 
     t0 = time.perf_counter()
     store = FrameStore.open(path, cache_dir=args.work / "frames")
-    print(f"frame cache ready in {time.perf_counter() - t0:.1f} s; dataset {store.episodes[-1]['to']} frames, "
-          f"{len(store.episodes)} episodes")  # fmt: skip
+    cache_s = time.perf_counter() - t0
+    print(f"frame cache ready in {cache_s:.1f} s; dataset {store.episodes[-1]['to']} frames, {len(store.episodes)} episodes")
     base_rss = rss_anon_mb()
     sampler = WindowSampler(store, 32, keys=KEYS, part="all")
     n, t0 = 0, time.perf_counter()
@@ -79,9 +89,11 @@ def main() -> None:
     print(f"sampler: {fast:,.0f} windows/s (32 steps, batch 32); anonymous RSS {base_rss:.0f} MB -> peak {peak:.0f} MB")
 
     t0 = time.perf_counter()
-    stock = _lerobot()("local/big", root=path, video_backend="pyav",
-                       delta_timestamps={k: [i / 50 for i in range(32)] for k in KEYS})  # fmt: skip
-    print(f"stock LeRobotDataset opened in {time.perf_counter() - t0:.1f} s")
+    stock = _lerobot()(
+        "local/big", root=path, video_backend="pyav", delta_timestamps={k: [i / 50 for i in range(32)] for k in KEYS}
+    )
+    stock_open_s = time.perf_counter() - t0
+    print(f"stock LeRobotDataset opened in {stock_open_s:.1f} s")
     rng = np.random.default_rng(0)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < args.seconds:
@@ -89,7 +101,28 @@ def main() -> None:
         n += 1
     slow = n / (time.perf_counter() - t0)
     print(f"stock  : {slow:,.1f} windows/s")
-    print(f"ratio  : {fast / slow:,.0f}x   (target >= 100x)")
+    print(f"ratio  : {fast / slow:,.0f}x   (target >= {TARGET_RATIO:g}x)")
+    _record.write(
+        args.results,
+        "sampler_speed",
+        args,
+        {
+            "frames": int(store.episodes[-1]["to"]),
+            "episodes": len(store.episodes),
+            "dataset_build_s": build_s if built else None,  # None: the dataset was already under --work
+            "frame_cache_s": cache_s,
+            "seq_len": 32,
+            "batch": 32,
+            "sampler_windows_per_s": fast,
+            "rss_anon_mb": base_rss,
+            "rss_anon_peak_mb": peak,
+            "stock_open_s": stock_open_s,
+            "stock_windows_per_s": slow,
+            "ratio": fast / slow,
+            "target_ratio": TARGET_RATIO,
+        },
+        clock,
+    )
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import argparse
 import os
 import time
 
+import _record
 import mujoco
 import numpy as np
 
@@ -21,11 +22,16 @@ from dwmp_data.sim.scenes import FAMILIES, make_scene
 from dwmp_data.spec import CONTROL_HZ, DECIMATION
 from dwmp_data.teachers.teacher import PrivilegedTeacher
 
+#: Issue 2's target for the full loop on one core (x real time).
+TARGET_RT = 35.0
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes-per-family", type=int, default=2)
+    _record.add_results_arg(ap, "sim_speed")
     args = ap.parse_args()
+    clock = _record.start()
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     scenes = [make_scene(f, "seen", s) for f in FAMILIES for s in range(args.episodes_per_family)]
     teacher = PrivilegedTeacher()
@@ -62,6 +68,25 @@ def main() -> None:
     print(f"physics only          : {sim_s / phys_s:6.1f}x real time ({phys_s / steps * 1e6:.0f} us/step)")
     print(f"sim + teacher + depth : {sim_s / full_s:6.1f}x real time ({full_s / steps * 1e6:.0f} us/step)")
     print(f"ratio full / physics  : {phys_s / full_s:.2f}")
+    _record.write(
+        args.results,
+        "sim_speed",
+        args,
+        {
+            "scenes": len(scenes),
+            "control_steps": steps,
+            "simulated_s": sim_s,
+            "physics_s": phys_s,
+            "full_s": full_s,
+            "physics_rt": sim_s / phys_s,
+            "full_rt": sim_s / full_s,
+            "physics_us_per_step": phys_s / steps * 1e6,
+            "full_us_per_step": full_s / steps * 1e6,
+            "ratio_full_physics": phys_s / full_s,
+            "target_full_rt": TARGET_RT,
+        },
+        clock,
+    )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Teacher success per family and difficulty, seen and unseen; prints a markdown table.
+"""Teacher success per family and difficulty, seen and unseen; prints a markdown table and writes
+benchmarks/results/teacher_eval.json (the source of RESULTS.md's table).
 
     python benchmarks/teacher_eval.py [--episodes 20] [--hard-episodes 10]
 """
@@ -6,7 +7,8 @@
 from __future__ import annotations
 
 import argparse
-import time
+
+import _record
 
 from dwmp_data.rollout import evaluate, summarise
 from dwmp_data.sim.env import EnvConfig
@@ -14,8 +16,15 @@ from dwmp_data.sim.scenes import FAMILIES
 from dwmp_data.teachers.teacher import PrivilegedTeacher
 
 #: Beyond the default: (family, difficulty, what it is).
-HARD = [("ceil", 1.0, "1.0 m ceiling"), ("bar", 0.5, "shin bar, top 0.13 m"), ("bar", 1.0, "hard bar, top 0.18 m"),
-        ("narrow", 0.5, "0.33 m slit"), ("narrow", 1.0, "0.25 m slit")]  # fmt: skip
+HARD = [
+    ("ceil", 1.0, "1.0 m ceiling"),
+    ("bar", 0.5, "shin bar, top 0.13 m"),
+    ("bar", 1.0, "hard bar, top 0.18 m"),
+    ("narrow", 0.5, "0.33 m slit"),
+    ("narrow", 1.0, "0.25 m slit"),
+]
+#: Issue 2's target: success on every family at the default difficulty, seen and unseen.
+TARGET_SUCCESS = 0.9
 
 
 def main() -> None:
@@ -23,21 +32,25 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--hard-episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    _record.add_results_arg(ap, "teacher_eval")
     args = ap.parse_args()
+    clock = _record.start()
     teacher, cfg = PrivilegedTeacher(), EnvConfig()
-    rows, t0 = [], time.perf_counter()
+    rows = []
     for split in ("seen", "unseen"):
         for fam, s in summarise(evaluate(teacher, list(FAMILIES), split, args.episodes, args.seed, 0.0, cfg)).items():
-            rows.append((fam, split, "0 (default)", s))
+            rows.append({"family": fam, "split": split, "difficulty": 0.0, "what": "default", **s})
     for fam, diff, what in HARD:
         s = summarise(evaluate(teacher, [fam], "seen", args.hard_episodes, args.seed, diff, cfg))[fam]
-        rows.append((fam, "seen", f"{diff} ({what})", s))
+        rows.append({"family": fam, "split": "seen", "difficulty": diff, "what": what, **s})
     print("| family | split | difficulty | episodes | success | contact | fall | timeout | clean success |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for fam, split, diff, s in rows:
-        print(f"| {fam} | {split} | {diff} | {s['episodes']} | {s['success']:.2f} | {s['contact']:.2f} | {s['fall']:.2f} "
-              f"| {s['timeout']:.2f} | {s['clean_success']:.2f} |")  # fmt: skip
-    print(f"\n({time.perf_counter() - t0:.0f} s)")
+    for r in rows:
+        print(
+            f"| {r['family']} | {r['split']} | {r['difficulty']:.1f} ({r['what']}) | {r['episodes']} | {r['success']:.2f} "
+            f"| {r['contact']:.2f} | {r['fall']:.2f} | {r['timeout']:.2f} | {r['clean_success']:.2f} |"
+        )
+    _record.write(args.results, "teacher_eval", args, {"rows": rows, "target_success": TARGET_SUCCESS}, clock)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ step for dwmp; the single RSSM step for dreamer), in torch eager and as one ONNX
 (dwmp_models.export). The paper's times (Table IV) are 1.25 / 8.67 / 22.12 ms at latent 2 / 8 / 16;
 the target is <= 1/10 of them and no slower than the Dreamer baseline measured in the same run.
 Training: window-steps/s (batch x seq_len per optimiser step) on real windows, all CPU threads.
+Writes benchmarks/results/world_model_speed.json (the source of RESULTS.md's tables).
 
     .venv/bin/python benchmarks/world_model_speed.py --dataset datasets/local/demo_teacher
 """
@@ -12,19 +13,20 @@ Training: window-steps/s (batch x seq_len per optimiser step) on real windows, a
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
 from pathlib import Path
 
+import _record
 import numpy as np
 import torch
 
 from dwmp_data.sampler import FrameStore, WindowSampler
 from dwmp_models.batch import WINDOW_KEYS, Batch, Normalizer
+from dwmp_models.config import MODEL_KINDS, WorldModelConfig
 from dwmp_models.export import example_inputs, export_step_onnx, onnx_session
-from dwmp_models.world_model import MODEL_KINDS, WorldModelConfig, build_world_model
+from dwmp_models.factory import build_world_model
 
 PAPER_MS = {2: 1.25, 8: 8.67, 16: 22.12}
 
@@ -92,9 +94,10 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=10)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seq-len", type=int, default=32)
-    ap.add_argument("--json", type=Path, default=None)
+    _record.add_results_arg(ap, "world_model_speed")
     args = ap.parse_args()
-    res: dict = {"inference": {}, "training": {}}
+    clock = _record.start()
+    res: dict = {"paper_ms": PAPER_MS, "inference": {}, "training": {}}
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         for latent in PAPER_MS:
@@ -104,16 +107,20 @@ def main() -> None:
                 fns.update(f)
             ms = best_block_ms(fns, args.calls)
             res["inference"][latent] = {**ms, "onnx_max_abs_diff": diffs}
-            print(f"latent {latent:2d} (paper {PAPER_MS[latent]} ms, target <= {PAPER_MS[latent] / 10:.3f} ms): "
-                  + "  ".join(f"{k} {v:.3f} ms" for k, v in ms.items())
-                  + f"  | onnx vs torch max diff {max(diffs.values()):.1e}")  # fmt: skip
+            print(
+                f"latent {latent:2d} (paper {PAPER_MS[latent]} ms, target <= {PAPER_MS[latent] / 10:.3f} ms): "
+                + "  ".join(f"{k} {v:.3f} ms" for k, v in ms.items())
+                + f"  | onnx vs torch max diff {max(diffs.values()):.1e}"
+            )
     torch.set_num_threads(os.cpu_count() or 1)
     for kind in MODEL_KINDS:
         rate = training(args.dataset, kind, args.batch, args.seq_len, args.train_steps)
         res["training"][kind] = rate
-        print(f"training {kind:8s}: {rate:,.0f} window-steps/s (batch {args.batch} x seq {args.seq_len}, {torch.get_num_threads()} threads)")
-    if args.json:
-        args.json.write_text(json.dumps(res, indent=2))
+        print(
+            f"training {kind:8s}: {rate:,.0f} window-steps/s (batch {args.batch} x seq {args.seq_len}, {torch.get_num_threads()} threads)"
+        )
+    res["training_threads"] = torch.get_num_threads()
+    _record.write(args.results, "world_model_speed", args, res, clock)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Shared CLI plumbing: one readable error line and a non-zero exit for every expected failure."""
+"""Shared CLI plumbing: one readable error line and exit status 2 for every failure the user can fix."""
 
 from __future__ import annotations
 
@@ -11,25 +11,22 @@ import typer
 from rich.console import Console
 from rich.text import Text
 
-from dwmp_data.assets import AssetError
-from dwmp_data.lerobot_io import DatasetError
-from dwmp_data.sim.scenes import SceneError
+from dwmp_data.errors import DwmpError
 
 console = Console(stderr=True)
 out = Console()
 
-#: Failures a user can fix; anything else is a bug and keeps its traceback.
-USER_ERRORS = (AssetError, SceneError, ValueError, FileNotFoundError, FileExistsError)
-
 
 def friendly(fn):
-    """Turn user errors into ``error: ...`` on stderr and exit code 2."""
+    """Turn a :class:`DwmpError` (a failure the user can fix) into ``error: ...`` on stderr and exit
+    code 2. Anything else, a plain ValueError from a numpy broadcast included, is a bug and keeps
+    its traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except USER_ERRORS as e:
+        except DwmpError as e:
             console.print(Text.assemble(("error:", "bold red"), " ", str(e)), highlight=False)  # no markup in e
             raise typer.Exit(2) from None
 

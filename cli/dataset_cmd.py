@@ -28,7 +28,7 @@ def info_command(
     path: Path = typer.Argument(..., help="Dataset directory (ROOT/REPO_ID)."),
     hash_: bool = typer.Option(False, "--hash", help="Also compute the content hash (reads every frame)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
-) -> None:  # fmt: skip
+) -> None:
     """Episodes, frames, per-family counts and success rates, features and size on disk."""
     info = dataset_info(path)
     if hash_:
@@ -36,8 +36,10 @@ def info_command(
     if as_json:
         out.print_json(json.dumps(info))
         return
-    out.print(f"[bold]{info['path']}[/]  {info['episodes']} episodes, {info['frames']} frames at {info['fps']} fps "
-              f"({info['frames'] / info['fps']:.0f} s), {_size(info['size_bytes'])} on disk, robot {info['robot_type']}")  # fmt: skip
+    out.print(
+        f"[bold]{info['path']}[/]  {info['episodes']} episodes, {info['frames']} frames at {info['fps']} fps "
+        f"({info['frames'] / info['fps']:.0f} s), {_size(info['size_bytes'])} on disk, robot {info['robot_type']}"
+    )
     out.print(f"phases {info['phases']}  splits {info['splits']}")
     fam = Table(title="episodes per family")
     for c in ("family", "episodes", "frames", "success", "contact"):

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from cli.common import console, friendly, out
+from dwmp_data.errors import UsageError
 
 app = typer.Typer(help="Look at episodes and world models in the Rerun viewer.", no_args_is_help=True)
 
@@ -17,19 +18,30 @@ app = typer.Typer(help="Look at episodes and world models in the Rerun viewer.",
 def episode_command(
     dataset: Path = typer.Option(..., help="LeRobot dataset directory written by `dwmp collect` (ROOT/REPO_ID)."),
     episode: int = typer.Option(..., min=0, help="Index of the episode to inspect (`dwmp dataset info` lists them)."),
-    checkpoint: Path = typer.Option(None, help="World-model run directory (or .pt) from `dwmp pretrain`: adds its posterior "
-                                               "reconstruction, open-loop and rolling imagination, and their errors."),
+    checkpoint: Path = typer.Option(
+        None,
+        help="World-model run directory (or .pt) from `dwmp pretrain`: adds its posterior "
+        "reconstruction, open-loop and rolling imagination, and their errors.",
+    ),
     context: int = typer.Option(8, min=1, help="With --checkpoint: frames observed before the open-loop imagination starts."),
-    horizon: int = typer.Option(32, min=1, help="With --checkpoint: steps imagined open-loop; the rolling view shows at each "
-                                                "frame the prediction made this many steps earlier."),
-    save: Path = typer.Option(None, help="Write the recording to this .rrd file (headless; open it with `rerun FILE`). "
-                                         "The default when neither --spawn nor --serve is given: out/inspect/<name>_episode<N>.rrd."),
+    horizon: int = typer.Option(
+        32,
+        min=1,
+        help="With --checkpoint: steps imagined open-loop; the rolling view shows at each "
+        "frame the prediction made this many steps earlier.",
+    ),
+    save: Path = typer.Option(
+        None,
+        help="Write the recording to this .rrd file (headless; open it with `rerun FILE`). "
+        "The default when neither --spawn nor --serve is given: out/inspect/<name>_episode<N>.rrd.",
+    ),
     spawn: bool = typer.Option(False, "--spawn", help="Open the Rerun desktop viewer and stream the recording into it."),
-    serve: bool = typer.Option(False, "--serve", help="Serve the Rerun web viewer on localhost, print its address and "
-                                                      "keep serving until Ctrl-C."),
+    serve: bool = typer.Option(
+        False, "--serve", help="Serve the Rerun web viewer on localhost, print its address and keep serving until Ctrl-C."
+    ),
     web_port: int = typer.Option(9090, min=1, max=65535, help="--serve: port of the web viewer page."),
     grpc_port: int = typer.Option(9876, min=1, max=65535, help="--serve / --spawn: port of the Rerun gRPC stream."),
-) -> None:  # fmt: skip
+) -> None:
     """Show one episode in Rerun: depth, proprioception, actions, rewards, the 3D scene, metadata.
 
     With --checkpoint, also what a world model believes of it: depth truth, reconstruction,
@@ -39,8 +51,8 @@ def episode_command(
     from dwmp_data.rerun_episode import Sink
     from dwmp_models.inspect import inspect_episode
 
-    if save is not None and (spawn or serve) or (spawn and serve):
-        raise ValueError("choose one of --save FILE, --spawn or --serve")
+    if (save is not None and (spawn or serve)) or (spawn and serve):
+        raise UsageError("choose one of --save FILE, --spawn or --serve")
     mode = "spawn" if spawn else "serve" if serve else "save"
     if mode == "save" and save is None:
         save = Path("out/inspect") / f"{dataset.name}_episode{episode}.rrd"
@@ -51,9 +63,12 @@ def episode_command(
     s = res.summary
     if s.get("depth_mse_k"):
         k = s["horizon"]
-        out.print(f"{s['model']} @ step {s['step']}: open-loop depth MSE {s['depth_mse_k'][0]:.5f} at k=1, "
-                  f"{s['depth_mse_k'][-1]:.5f} at k={k} (copy last frame {s['copy_last_mse_k'][-1]:.5f}); "
-                  f"proprio MSE {s['prop_mse_k'][-1]:.4f} at k={k}", soft_wrap=True)  # fmt: skip
+        out.print(
+            f"{s['model']} @ step {s['step']}: open-loop depth MSE {s['depth_mse_k'][0]:.5f} at k=1, "
+            f"{s['depth_mse_k'][-1]:.5f} at k={k} (copy last frame {s['copy_last_mse_k'][-1]:.5f}); "
+            f"proprio MSE {s['prop_mse_k'][-1]:.4f} at k={k}",
+            soft_wrap=True,
+        )
     elif s.get("model"):
         out.print(f"{s['model']} has no temporal prior: the recording shows its reconstruction only")
     if mode == "save":

@@ -16,6 +16,6 @@ def scene_command(
     split: str = typer.Option("seen", help="seen | unseen."),
     seed: int = typer.Option(0, min=0, help="Scene seed."),
     difficulty: float = typer.Option(0.0, min=0.0, max=1.0, help="0 = default (easy) ... 1 = hard."),
-) -> None:  # fmt: skip
+) -> None:
     """Print the scene record for (family, split, seed, difficulty) as JSON."""
     out.print_json(json.dumps(make_scene(family, split, seed, difficulty).to_dict()))

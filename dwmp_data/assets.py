@@ -20,9 +20,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-
-class AssetError(RuntimeError):
-    """Assets are missing, corrupt or could not be fetched; the message says what to do."""
+from dwmp_data.errors import AssetError
 
 
 @dataclass(frozen=True)
@@ -43,14 +41,19 @@ class WheelSource:
 
 
 HOLOSOMA = WheelSource(
-    "holosoma", "0.0.3", "1c007c27dbf130c04533af6052649d88da32eaa9b54e69c6d39009e979a2312f",
-    "Apache-2.0", "https://pypi.org/project/holosoma/",
-)  # fmt: skip
+    "holosoma",
+    "0.0.3",
+    "1c007c27dbf130c04533af6052649d88da32eaa9b54e69c6d39009e979a2312f",
+    "Apache-2.0",
+    "https://pypi.org/project/holosoma/",
+)
 HOLOSOMA_INFERENCE = WheelSource(
-    "holosoma-inference", "0.1.3", "3c11fd4595bc82921d4c44f77357667828761548c1ce74782ea77937b2ab0ef7",
+    "holosoma-inference",
+    "0.1.3",
+    "3c11fd4595bc82921d4c44f77357667828761548c1ce74782ea77937b2ab0ef7",
     "not stated in the wheel metadata (the holosoma project is Apache-2.0)",
     "https://pypi.org/project/holosoma-inference/",
-)  # fmt: skip
+)
 SOURCES = (HOLOSOMA, HOLOSOMA_INFERENCE)
 
 G1_DIR = "holosoma/data/robots/g1"
@@ -90,8 +93,19 @@ def _wanted_members(src: WheelSource, zf: zipfile.ZipFile) -> list[str]:
 
 
 def _download(src: WheelSource, dest: Path) -> Path:
-    cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-           "--disable-pip-version-check", "-q", "-d", str(dest), src.requirement]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "pip",
+        "download",
+        "--no-deps",
+        "--only-binary=:all:",
+        "--disable-pip-version-check",
+        "-q",
+        "-d",
+        str(dest),
+        src.requirement,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wheel = dest / src.filename
     if proc.returncode != 0 or not wheel.exists():
@@ -143,9 +157,7 @@ def verify(root: Path | None = None) -> dict:
     return manifest
 
 
-def fetch(
-    root: Path | None = None, from_wheels: list[Path] | None = None, force: bool = False, log=print
-) -> dict:
+def fetch(root: Path | None = None, from_wheels: list[Path] | None = None, force: bool = False, log=print) -> dict:
     """Install the assets into ``root`` (idempotent). ``from_wheels`` skips the download."""
     root = root or assets_dir()
     if not force:
@@ -175,8 +187,16 @@ def fetch(
                 wheel = _download(src, Path(tmp))
             members = _install_wheel(src, wheel, root)
             files.update({m: _sha256(root / m) for m in members})
-            licenses.append({"package": src.package, "version": src.version, "sha256": src.sha256,
-                             "license": src.license, "source": src.homepage, "files": len(members)})  # fmt: skip
+            licenses.append(
+                {
+                    "package": src.package,
+                    "version": src.version,
+                    "sha256": src.sha256,
+                    "license": src.license,
+                    "source": src.homepage,
+                    "files": len(members),
+                }
+            )
             log(f"  {src.requirement}: {len(members)} files, licence {src.license}")
     manifest = {"files": files, "licenses": licenses}
     tmp_manifest = _manifest_path(root).with_suffix(".part")

@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from dwmp_data.episodes import PHASES, EpisodeData, EpisodeMeta, EpisodeRecorder
+from dwmp_data.errors import DatasetError, MissingError, UsageError
 from dwmp_data.policy import Policy
 from dwmp_data.rollout import run_episode
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
@@ -50,7 +51,7 @@ class CollectPlan:
         parse_families(list(self.families))
         check_split(self.split)
         if self.seed < 0:
-            raise ValueError(f"seed must be non-negative, got {self.seed}")
+            raise UsageError(f"seed must be non-negative, got {self.seed}")
 
     def item(self, i: int) -> PlanItem:
         return PlanItem(i, self.families[i % len(self.families)], self.split, self.seed + i, self.difficulty)
@@ -66,11 +67,20 @@ def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> 
     res = run_episode(env, policy, scene, item.seed, on_step=rec)
     level = getattr(policy, "exploration", None)
     meta = EpisodeMeta(
-        plan_index=item.index, family=item.family, split=item.split, seed=item.seed, difficulty=item.difficulty,
-        scene=scene.to_json(), outcome=res.outcome, length=res.steps, policy_id=policy.policy_id, phase=phase,
-        exploration=-1 if level is None else int(level), contact_steps=res.contact_steps,
+        plan_index=item.index,
+        family=item.family,
+        split=item.split,
+        seed=item.seed,
+        difficulty=item.difficulty,
+        scene=scene.to_json(),
+        outcome=res.outcome,
+        length=res.steps,
+        policy_id=policy.policy_id,
+        phase=phase,
+        exploration=-1 if level is None else int(level),
+        contact_steps=res.contact_steps,
         episode_return=res.episode_return,
-    )  # fmt: skip
+    )
     return rec.finish(meta)
 
 
@@ -109,9 +119,9 @@ def run_plan(
     The workers start at once, not at the first ``next()``: they simulate while the caller opens
     its dataset (importing lerobot alone takes ~3 s). Closing the iterator stops them."""
     if phase not in PHASES:
-        raise ValueError(f"unknown phase {phase!r}; choose from {PHASES}")
+        raise UsageError(f"unknown phase {phase!r}; choose from {PHASES}")
     if workers < 0:
-        raise ValueError(f"workers must be >= 0, got {workers}")
+        raise UsageError(f"workers must be >= 0, got {workers}")
     if workers == 0:
         env, policy = G1ObstacleEnv(env_cfg), policy_factory()
         return (simulate(item, env, policy, phase) for item in items)
@@ -157,22 +167,38 @@ def pending_items(plan: CollectPlan, episodes: int, existing: list[dict], policy
     for row in existing:
         i = row.get("plan_index")
         if i is None or i < 0:
-            raise ValueError("the dataset holds episodes that no collection plan produced (imported or merged); "
-                             "resume is only possible on a dataset written by dwmp collect")  # fmt: skip
+            raise DatasetError(
+                "the dataset holds episodes that no collection plan produced (imported or merged); "
+                "resume is only possible on a dataset written by dwmp collect"
+            )
         if _plan_key(row) != _plan_key(plan.item(i)):
-            raise ValueError(f"episode {row['episode_index']} (plan index {i}: {_plan_key(row)}) does not match this "
-                             f"run's plan ({_plan_key(plan.item(i))}); resume with the original --scenes/--split/--seed/--difficulty")  # fmt: skip
+            raise DatasetError(
+                f"episode {row['episode_index']} (plan index {i}: {_plan_key(row)}) does not match this "
+                f"run's plan ({_plan_key(plan.item(i))}); resume with the original --scenes/--split/--seed/--difficulty"
+            )
         if policy_id is not None and row.get("policy_id") != policy_id:
-            raise ValueError(f"the dataset was collected by {row.get('policy_id')!r}, not {policy_id!r}")
+            raise DatasetError(f"the dataset was collected by {row.get('policy_id')!r}, not {policy_id!r}")
         if i in done:
-            raise ValueError(f"plan index {i} appears twice in the dataset (episodes {done[i]} and {row['episode_index']})")
+            raise DatasetError(f"plan index {i} appears twice in the dataset (episodes {done[i]} and {row['episode_index']})")
         done[i] = row["episode_index"]
     return [plan.item(i) for i in range(episodes) if i not in done]
 
 
-def collect_to_dataset(plan: CollectPlan, episodes: int, policy_factory: Callable[[], Policy], env_cfg: EnvConfig,
-                       workers: int, path, repo_id: str, resume: bool = False, phase: str = "teacher",
-                       checkpoint_s: float = 10.0, on_episode=None, on_start=None, log=print) -> CollectResult:  # fmt: skip
+def collect_to_dataset(
+    plan: CollectPlan,
+    episodes: int,
+    policy_factory: Callable[[], Policy],
+    env_cfg: EnvConfig,
+    workers: int,
+    path,
+    repo_id: str,
+    resume: bool = False,
+    phase: str = "teacher",
+    checkpoint_s: float = 10.0,
+    on_episode=None,
+    on_start=None,
+    log=print,
+) -> CollectResult:
     """Collect ``episodes`` plan items into the LeRobot dataset at ``path``.
 
     Ctrl-C or SIGTERM stop cleanly: every finished episode is finalized and ``--resume`` continues.
@@ -183,10 +209,10 @@ def collect_to_dataset(plan: CollectPlan, episodes: int, policy_factory: Callabl
     from dwmp_data.signals import StopRequest
 
     if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+        raise UsageError(f"episodes must be >= 1, got {episodes}")
     path = Path(path)
     if resume and not path.exists():
-        raise FileNotFoundError(f"--resume: {path} does not exist (drop --resume to create it)")
+        raise MissingError(f"--resume: {path} does not exist (drop --resume to create it)")
     probe_id = policy_factory().policy_id if resume else None
     # Checks and crash recovery first; lerobot is opened once the workers are simulating.
     writer = EpisodeWriter(path, repo_id, "resume" if resume else "create", checkpoint_s, log=log, lazy=True)

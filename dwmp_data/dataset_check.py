@@ -15,14 +15,12 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from dwmp_data.episodes import PHASES
-from dwmp_data.lerobot_io import (
-    DEPTH_KEY, META_COLUMNS, DatasetError, check_schema, column_numpy, data_files, episode_table, read_info,
-)  # fmt: skip
+from dwmp_data.errors import DatasetError
+from dwmp_data.features import DEPTH_KEY, DONE_KEY, FLOAT_KEYS, META_COLUMNS
+from dwmp_data.lerobot_io import check_schema, column_numpy, data_files, episode_table, read_info
 from dwmp_data.sim.env import OUTCOMES
 from dwmp_data.sim.scenes import FAMILIES, SPLITS
 from dwmp_data.spec import DEPTH_FAR
-
-FLOAT_KEYS = ("observation.state", "observation.target", "observation.privileged", "action", "next.reward")
 
 
 def disk_size(path: Path) -> int:
@@ -40,8 +38,10 @@ def dataset_info(path: Path) -> dict:
         f["frames"] += r["length"]
         f["success"] += r.get("outcome") == "success"
         f["contact"] += (r.get("contact_steps") or 0) > 0
-    families = {k: {**v, "success_rate": v["success"] / v["episodes"], "contact_rate": v["contact"] / v["episodes"]}
-                for k, v in fams.items()}  # fmt: skip
+    families = {
+        k: {**v, "success_rate": v["success"] / v["episodes"], "contact_rate": v["contact"] / v["episodes"]}
+        for k, v in fams.items()
+    }
     return {
         "path": str(path),
         "fps": info.get("fps"),
@@ -92,7 +92,7 @@ def _depth_max(col) -> tuple[int, int]:
     for b in col.combine_chunks().field("bytes").to_pylist():
         try:
             a = np.asarray(Image.open(io.BytesIO(b)))
-        except Exception:  # noqa: BLE001 - any undecodable image is a problem to report
+        except Exception:
             bad += 1
             continue
         mx = max(mx, int(a.max()))
@@ -124,7 +124,7 @@ def validate(path: Path, max_problems: int = 50) -> list[str]:
     for f in files:
         try:
             t = pq.read_table(f)
-        except Exception as e:  # noqa: BLE001 - a corrupt/truncated parquet is reported, not raised
+        except Exception as e:
             bad(f"{f.relative_to(path)}: unreadable parquet ({type(e).__name__}: {str(e)[:120]})")
             continue
         total += t.num_rows
@@ -145,7 +145,7 @@ def validate(path: Path, max_problems: int = 50) -> list[str]:
         off = np.abs(ts - fi / fps)
         if (off > 1e-4).any():
             bad(f"{f.name}: {int((off > 1e-4).sum())} timestamp(s) differ from frame_index/fps (worst {off.max():.4f} s)")
-        done = t.column("next.done").to_numpy(zero_copy_only=False)
+        done = t.column(DONE_KEY).to_numpy(zero_copy_only=False)
         metas = {c: t.column(c).to_pylist() for c in META_COLUMNS}
         for i in range(len(ep)):
             e = int(ep[i])
@@ -172,7 +172,7 @@ def validate(path: Path, max_problems: int = 50) -> list[str]:
             bad(f"episode {e}: global indices are not contiguous from {next_index}")
         next_index = gidx[-1] + 1 if gidx else next_index
         if [d for _, _, d in fr] != [False] * (len(fr) - 1) + [True]:
-            bad(f"episode {e}: next.done must be true on the last frame only")
+            bad(f"episode {e}: {DONE_KEY} must be true on the last frame only")
         if lengths is not None and lengths.get(e) != len(fr):
             bad(f"episode {e}: meta/episodes says length {lengths.get(e)}, data has {len(fr)} frames")
         m = meta_values.get(e, {})
@@ -198,7 +198,7 @@ def _episode_lengths(path: Path, bad) -> dict[int, int] | None:
     for f in files:
         try:
             t = pq.read_table(f, columns=["episode_index", "length"]).to_pydict()
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             bad(f"meta/episodes/{f.parent.name}/{f.name}: unreadable ({type(e).__name__})")
             continue
         out.update(zip(t["episode_index"], t["length"]))

@@ -50,7 +50,7 @@ class EpisodeMeta:
         return json.dumps(asdict(self), sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> "EpisodeMeta":
+    def from_json(cls, text: str) -> EpisodeMeta:
         return cls(**json.loads(text))
 
 
@@ -73,7 +73,7 @@ class EpisodeData:
         assert self.depth_mm.ndim == 3 and len(self.depth_mm) == T and self.depth_mm.dtype == np.uint16
         assert self.reward.shape == self.done.shape == self.success.shape == (T,)
         assert self.privileged.shape == (T, PRIVILEGED.size)
-        assert T == self.meta.length and T > 0
+        assert self.meta.length == T and T > 0
 
     def __len__(self) -> int:
         return len(self.state)
@@ -83,8 +83,11 @@ class EpisodeData:
 class EpisodeRecorder:
     """Collects one episode step by step (``rollout.run_episode``'s ``on_step`` hook)."""
 
-    rows: dict[str, list] = field(default_factory=lambda: {k: [] for k in
-                                  ("state", "target", "depth_mm", "action", "reward", "done", "success", "privileged")})  # fmt: skip
+    rows: dict[str, list] = field(
+        default_factory=lambda: {
+            k: [] for k in ("state", "target", "depth_mm", "action", "reward", "done", "success", "privileged")
+        }
+    )
     _last_depth: np.ndarray | None = None
     _last_depth_mm: np.ndarray | None = None
 

@@ -45,11 +45,24 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from dwmp_data.episodes import MM_PER_M, EpisodeData, depth_to_m
+from dwmp_data.errors import UsageError
 from dwmp_data.sim.depth import DepthConfig, pixel_rays
 from dwmp_data.sim.robot import replay_kinematics
 from dwmp_data.sim.scenes import FAMILIES, SceneError, make_scene, primitive_quat, primitives_from_privileged
-from dwmp_data.spec import (ACTION, CONTROL_HZ, DEPTH_FAR, JOINT_GROUPS, JOINT_INDEX, JOINT_NAMES, MAX_PRIMITIVES, PRIVILEGED,
-                            STATE, TARGET, Layout, wire_signature)  # fmt: skip
+from dwmp_data.spec import (
+    ACTION,
+    CONTROL_HZ,
+    DEPTH_FAR,
+    JOINT_GROUPS,
+    JOINT_INDEX,
+    JOINT_NAMES,
+    MAX_PRIMITIVES,
+    PRIVILEGED,
+    STATE,
+    TARGET,
+    Layout,
+    wire_signature,
+)
 
 APP_ID = "dwmp"
 FRAME, TIME = "frame", "time"
@@ -65,8 +78,21 @@ CAMERA, PINHOLE, DEPTH_POINTS = "world/camera", "world/camera/image", "world/dep
 FAR_MM = DEPTH_FAR * MM_PER_M
 NO_RETURN = 0.95  # depth beyond this fraction of the far clip is "nothing hit" (plus noise)
 #: Series colours (tab10): a joint keeps its colour in every plot, truth and prediction alike.
-PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-                    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]], np.uint8)  # fmt: skip
+PALETTE = np.array(
+    [
+        [31, 119, 180],
+        [255, 127, 14],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [127, 127, 127],
+        [188, 189, 34],
+        [23, 190, 207],
+    ],
+    np.uint8,
+)
 
 
 # ---------------------------------------------------------------- column helpers
@@ -76,8 +102,14 @@ def time_columns(frames: np.ndarray, fps: int = CONTROL_HZ) -> list[rr.TimeColum
     return [rr.TimeColumn(FRAME, sequence=frames), rr.TimeColumn(TIME, duration=frames / fps)]
 
 
-def send_depth(rec: rr.RecordingStream, path: str, depth_mm: np.ndarray, frames: np.ndarray,
-               depth_range: tuple[float, float] = (0.0, FAR_MM), colormap: str = "turbo") -> None:  # fmt: skip
+def send_depth(
+    rec: rr.RecordingStream,
+    path: str,
+    depth_mm: np.ndarray,
+    frames: np.ndarray,
+    depth_range: tuple[float, float] = (0.0, FAR_MM),
+    colormap: str = "turbo",
+) -> None:
     """uint16 millimetre images (n, H, W) as a DepthImage column: the pixels go out unchanged."""
     assert depth_mm.dtype == np.uint16 and depth_mm.ndim == 3 and len(depth_mm) == len(frames), (depth_mm.shape, len(frames))
     n, h, w = depth_mm.shape
@@ -87,8 +119,15 @@ def send_depth(rec: rr.RecordingStream, path: str, depth_mm: np.ndarray, frames:
     rec.send_columns(path, indexes=time_columns(frames), columns=rr.DepthImage.columns(buffer=buf))
 
 
-def send_series(rec: rr.RecordingStream, path: str, values: np.ndarray, names: Sequence[str], frames: np.ndarray,
-                width: float = 1.5, colors: np.ndarray | None = None) -> None:  # fmt: skip
+def send_series(
+    rec: rr.RecordingStream,
+    path: str,
+    values: np.ndarray,
+    names: Sequence[str],
+    frames: np.ndarray,
+    width: float = 1.5,
+    colors: np.ndarray | None = None,
+) -> None:
     """(n, k) values as k named line series of one entity."""
     values = np.asarray(values, np.float64).reshape(len(frames), -1)
     k = values.shape[1]
@@ -115,8 +154,16 @@ def layout_series(root: str, layout: Layout, blocks: Sequence[str] | None = None
     return out
 
 
-def send_layout(rec: rr.RecordingStream, root: str, layout: Layout, values: np.ndarray, frames: np.ndarray,
-                blocks: Sequence[str] | None = None, suffix: str = "", width: float = 1.5) -> None:  # fmt: skip
+def send_layout(
+    rec: rr.RecordingStream,
+    root: str,
+    layout: Layout,
+    values: np.ndarray,
+    frames: np.ndarray,
+    blocks: Sequence[str] | None = None,
+    suffix: str = "",
+    width: float = 1.5,
+) -> None:
     """A wire-format vector series (n, layout.size) as the plots of :func:`layout_series`."""
     assert values.shape == (len(frames), layout.size), (layout.name, values.shape, len(frames))
     for path, cols, names in layout_series(root, layout, blocks):
@@ -152,8 +199,11 @@ def _log_outcome(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray) -
         events.sort()
         outcome = ep.meta.outcome or "?"
         text = [f"frame {f}: {name} (outcome {outcome})" for f, name in events]
-        rec.send_columns(EVENTS, indexes=time_columns([f for f, _ in events]),
-                         columns=rr.TextLog.columns(text=text, level=["INFO"] * len(text)))  # fmt: skip
+        rec.send_columns(
+            EVENTS,
+            indexes=time_columns([f for f, _ in events]),
+            columns=rr.TextLog.columns(text=text, level=["INFO"] * len(text)),
+        )
 
 
 def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg: DepthConfig) -> None:
@@ -164,19 +214,33 @@ def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg
 
     xy = np.concatenate([base_p[:, :2], target_w[:, :2], np.array([p["pos"][:2] for p in prims]).reshape(-1, 2)])
     lo, hi = xy.min(0) - 1.0, xy.max(0) + 1.0
-    rec.log(FLOOR, rr.Boxes3D(centers=[[*(lo + hi) / 2, -0.005]], half_sizes=[[*(hi - lo) / 2, 0.005]],
-                              colors=[(90, 102, 115)], fill_mode="solid"), static=True)  # fmt: skip
+    rec.log(
+        FLOOR,
+        rr.Boxes3D(
+            centers=[[*(lo + hi) / 2, -0.005]], half_sizes=[[*(hi - lo) / 2, 0.005]], colors=[(90, 102, 115)], fill_mode="solid"
+        ),
+        static=True,
+    )
     for path, kind in ((BOXES, "box"), (CYLINDERS, "cylinder")):
         ps = [p for p in prims if p["kind"] == kind]
         if not ps:
             continue
         quats = [rr.Quaternion(xyzw=primitive_quat(p)[[1, 2, 3, 0]]) for p in ps]
-        common = dict(centers=[p["pos"] for p in ps], quaternions=quats, colors=[(217, 115, 51)] * len(ps),
-                      labels=[f"{kind} {i}" for i in range(len(ps))], fill_mode="solid")  # fmt: skip
+        common = dict(
+            centers=[p["pos"] for p in ps],
+            quaternions=quats,
+            colors=[(217, 115, 51)] * len(ps),
+            labels=[f"{kind} {i}" for i in range(len(ps))],
+            fill_mode="solid",
+        )
         if kind == "box":
             rec.log(path, rr.Boxes3D(half_sizes=[p["size"] for p in ps], **common), static=True)
         else:  # radius sx, half length sy
-            rec.log(path, rr.Cylinders3D(radii=[p["size"][0] for p in ps], lengths=[2 * p["size"][1] for p in ps], **common), static=True)
+            rec.log(
+                path,
+                rr.Cylinders3D(radii=[p["size"][0] for p in ps], lengths=[2 * p["size"][1] for p in ps], **common),
+                static=True,
+            )
     rec.log(TRAJECTORY, rr.LineStrips3D([base_p], colors=[(66, 135, 245)], radii=0.01), static=True)
     rec.log(TARGET_POINT, rr.Points3D.from_fields(radii=0.08, colors=[(51, 204, 77)], labels=["target"]), static=True)
     rec.send_columns(TARGET_POINT, indexes=time_columns(frames), columns=rr.Points3D.columns(positions=target_w))
@@ -184,12 +248,25 @@ def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg
     kin = replay_kinematics(base_p, base_q, STATE.get(ep.state, "joint_pos").astype(np.float64))
     bones = kin.body_pos[:, kin.bones]  # (T, N, 2, 3): child and parent origin per bone
     rec.log(ROBOT, rr.LineStrips3D.from_fields(colors=[(230, 230, 230)], radii=0.015), static=True)
-    rec.send_columns(ROBOT, indexes=time_columns(frames),
-                     columns=rr.LineStrips3D.columns(strips=bones.reshape(-1, 2, 3)).partition([len(kin.bones)] * len(frames)))  # fmt: skip
-    rec.send_columns(CAMERA, indexes=time_columns(frames),
-                     columns=rr.Transform3D.columns(translation=kin.camera_pos, mat3x3=kin.camera_mat))  # fmt: skip
-    rec.log(PINHOLE, rr.Pinhole(focal_length=list(cfg.focal_px), width=cfg.width, height=cfg.height,
-                                camera_xyz=rr.ViewCoordinates.RUB, image_plane_distance=0.3), static=True)  # fmt: skip
+    rec.send_columns(
+        ROBOT,
+        indexes=time_columns(frames),
+        columns=rr.LineStrips3D.columns(strips=bones.reshape(-1, 2, 3)).partition([len(kin.bones)] * len(frames)),
+    )
+    rec.send_columns(
+        CAMERA, indexes=time_columns(frames), columns=rr.Transform3D.columns(translation=kin.camera_pos, mat3x3=kin.camera_mat)
+    )
+    rec.log(
+        PINHOLE,
+        rr.Pinhole(
+            focal_length=list(cfg.focal_px),
+            width=cfg.width,
+            height=cfg.height,
+            camera_xyz=rr.ViewCoordinates.RUB,
+            image_plane_distance=0.3,
+        ),
+        static=True,
+    )
 
     # Back-project each new camera frame (depth is held between 10 Hz frames) into the world.
     new = np.flatnonzero(np.r_[True, (ep.depth_mm[1:] != ep.depth_mm[:-1]).any((1, 2))])
@@ -198,22 +275,39 @@ def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg
     cam = z[..., None] * pixel_rays(cfg)[None]  # (S, HW, 3) camera frame
     world = np.einsum("sij,skj->ski", kin.camera_mat[new], cam) + kin.camera_pos[new, None]
     rec.log(DEPTH_POINTS, rr.Points3D.from_fields(radii=0.012, colors=[(120, 200, 255)]), static=True)
-    rec.send_columns(DEPTH_POINTS, indexes=time_columns(frames[new]),
-                     columns=rr.Points3D.columns(positions=world[valid].astype(np.float32)).partition(valid.sum(1)))  # fmt: skip
+    rec.send_columns(
+        DEPTH_POINTS,
+        indexes=time_columns(frames[new]),
+        columns=rr.Points3D.columns(positions=world[valid].astype(np.float32)).partition(valid.sum(1)),
+    )
 
 
 def metadata_markdown(ep: EpisodeData, title: str, cfg: DepthConfig) -> str:
     m = ep.meta
-    rows = [("frames", f"{len(ep)} ({len(ep) / CONTROL_HZ:.2f} s at {CONTROL_HZ} Hz)"), ("outcome", m.outcome),
-            ("return", f"{ep.reward.sum():.3f}"), ("family / split", f"{m.family} / {m.split}"), ("seed", m.seed),
-            ("difficulty", m.difficulty), ("policy", m.policy_id), ("phase", m.phase), ("exploration level", m.exploration),
-            ("obstacle contact steps", m.contact_steps), ("plan index", m.plan_index),
-            ("depth", f"{cfg.height}x{cfg.width} uint16 mm, far {cfg.far} m, fov {cfg.fov_deg} deg"),
-            ("wire format", wire_signature((cfg.height, cfg.width)))]  # fmt: skip
+    rows = [
+        ("frames", f"{len(ep)} ({len(ep) / CONTROL_HZ:.2f} s at {CONTROL_HZ} Hz)"),
+        ("outcome", m.outcome),
+        ("return", f"{ep.reward.sum():.3f}"),
+        ("family / split", f"{m.family} / {m.split}"),
+        ("seed", m.seed),
+        ("difficulty", m.difficulty),
+        ("policy", m.policy_id),
+        ("phase", m.phase),
+        ("exploration level", m.exploration),
+        ("obstacle contact steps", m.contact_steps),
+        ("plan index", m.plan_index),
+        ("depth", f"{cfg.height}x{cfg.width} uint16 mm, far {cfg.far} m, fov {cfg.fov_deg} deg"),
+        ("wire format", wire_signature((cfg.height, cfg.width))),
+    ]
     lines = [f"# {title}", "", "| field | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in rows], "", "## Scene"]
     prims = primitives_from_privileged(ep.privileged[0])
-    lines += ["", f"{len(prims)} obstacle primitive(s) stored in `observation.privileged`:", "",
-              "| kind | centre (m) | half size (m) | yaw (rad) |", "|---|---|---|---|"]  # fmt: skip
+    lines += [
+        "",
+        f"{len(prims)} obstacle primitive(s) stored in `observation.privileged`:",
+        "",
+        "| kind | centre (m) | half size (m) | yaw (rad) |",
+        "|---|---|---|---|",
+    ]
     lines += [f"| {p['kind']} | {_fmt(p['pos'])} | {_fmt(p['size'])} | {p['yaw']:.3f} |" for p in prims]
     lines += ["", _scene_record_text(ep, prims)]
     return "\n".join(lines)
@@ -235,11 +329,17 @@ def _scene_record_text(ep: EpisodeData, prims: list[dict]) -> str:
         return f"The scene record could not be regenerated: {e}"
     stored = np.stack([PRIVILEGED.get(ep.privileged[0], f"obstacle{i}") for i in range(MAX_PRIMITIVES)])
     same = np.allclose(scene.primitive_table(), stored, atol=1e-5)
-    parts = [f"Scene record regenerated from ({m.family}, {m.split}, seed {m.seed}, difficulty {m.difficulty}): "
-             + ("matches the stored primitives." if same else "**differs from the stored primitives** (another scene version?)."),
-             "", "| component | centre (m) | yaw (rad) | parameters |", "|---|---|---|---|"]  # fmt: skip
-    parts += [f"| {c.kind} | {_fmt(c.center)} | {c.yaw:.3f} | "
-              + ", ".join(f"{k} {v:.3f}" for k, v in c.params.items()) + " |" for c in scene.components]  # fmt: skip
+    parts = [
+        f"Scene record regenerated from ({m.family}, {m.split}, seed {m.seed}, difficulty {m.difficulty}): "
+        + ("matches the stored primitives." if same else "**differs from the stored primitives** (another scene version?)."),
+        "",
+        "| component | centre (m) | yaw (rad) | parameters |",
+        "|---|---|---|---|",
+    ]
+    parts += [
+        f"| {c.kind} | {_fmt(c.center)} | {c.yaw:.3f} | " + ", ".join(f"{k} {v:.3f}" for k, v in c.params.items()) + " |"
+        for c in scene.components
+    ]
     parts += ["", f"target {_fmt(scene.target)}"]
     return "\n".join(parts)
 
@@ -252,29 +352,39 @@ def scene_view(ep: EpisodeData) -> rrb.Spatial3DView:
     mid = (base[0] + target) / 2
     eye = base[0] - 1.6 * (target - base[0]) / max(np.linalg.norm(target[:2] - base[0, :2]), 1e-6)
     eye[2] = 3.0
-    return rrb.Spatial3DView(origin=WORLD, name="scene", eye_controls=rrb.EyeControls3D(position=eye, look_target=[mid[0], mid[1], 0.3]))
+    return rrb.Spatial3DView(
+        origin=WORLD, name="scene", eye_controls=rrb.EyeControls3D(position=eye, look_target=[mid[0], mid[1], 0.3])
+    )
 
 
 def depth_view(path: str, name: str) -> rrb.Spatial2DView:
     return rrb.Spatial2DView(origin=path, name=name)
 
 
-def plot_views(root: str, layout: Layout, block: str, label: str = "",
-               extra: Callable[[str], list[str]] | None = None) -> list[rrb.TimeSeriesView]:  # fmt: skip
+def plot_views(
+    root: str, layout: Layout, block: str, label: str = "", extra: Callable[[str], list[str]] | None = None
+) -> list[rrb.TimeSeriesView]:
     """One time-series view per plot of a block (per joint group for joint blocks), titled
     ``label [group]``; ``extra(path)`` names more entities to draw in the same view."""
     views = []
     for path, _, _ in layout_series(root, layout, [block]):
         group = path.removeprefix(f"{root}/{block}").strip("/")
-        views.append(rrb.TimeSeriesView(origin="/", contents=[f"/{path}", *(f"/{p}" for p in (extra(path) if extra else []))],
-                                        name=f"{label or block} {group}".strip()))  # fmt: skip
+        views.append(
+            rrb.TimeSeriesView(
+                origin="/",
+                contents=[f"/{path}", *(f"/{p}" for p in (extra(path) if extra else []))],
+                name=f"{label or block} {group}".strip(),
+            )
+        )
     return views
 
 
-def episode_tabs(extra: Callable[[str], list[str]] | None = None,
-                 more: dict[str, list[rrb.View]] | None = None) -> list[rrb.Container]:  # fmt: skip
+def episode_tabs(
+    extra: Callable[[str], list[str]] | None = None, more: dict[str, list[rrb.View]] | None = None
+) -> list[rrb.Container]:
     """The raw episode's plots, one tab per kind; ``extra`` adds entities to the proprioception
     plots (see :func:`plot_views`), ``more`` appends views to the tab of that name."""
+
     def tab(name, views):
         return rrb.Vertical(*views, *(more or {}).get(name, []), name=name)
 
@@ -284,14 +394,25 @@ def episode_tabs(extra: Callable[[str], list[str]] | None = None,
         tab("joint velocities", plot_views(PROPRIO, STATE, "joint_vel", "dq", extra)),
         tab("actions", plot_views(ACTIONS, ACTION, "joint_target", "q target")),
         tab("base", [*base, *plot_views(PROPRIO, TARGET, "target_h", "target (heading frame)", extra)]),
-        tab("episode", [rrb.TimeSeriesView(origin="/", contents=[f"/{REWARD}", f"/{DONE}", f"/{SUCCESS}"], name="reward, done, success"),
-                        rrb.TimeSeriesView(origin=f"/{RETURN}", name="return"), rrb.TextLogView(origin=f"/{EVENTS}", name="events")]),
-    ]  # fmt: skip
+        tab(
+            "episode",
+            [
+                rrb.TimeSeriesView(origin="/", contents=[f"/{REWARD}", f"/{DONE}", f"/{SUCCESS}"], name="reward, done, success"),
+                rrb.TimeSeriesView(origin=f"/{RETURN}", name="return"),
+                rrb.TextLogView(origin=f"/{EVENTS}", name="events"),
+            ],
+        ),
+    ]
 
 
-def episode_blueprint(ep: EpisodeData, depth_panel: rrb.Container | None = None,
-                      tabs_extra: Callable[[str], list[str]] | None = None, tabs_more: dict[str, list[rrb.View]] | None = None,
-                      last_tabs: Sequence[rrb.Container] = (), metadata_tab: bool = False) -> rrb.Blueprint:  # fmt: skip
+def episode_blueprint(
+    ep: EpisodeData,
+    depth_panel: rrb.Container | None = None,
+    tabs_extra: Callable[[str], list[str]] | None = None,
+    tabs_more: dict[str, list[rrb.View]] | None = None,
+    last_tabs: Sequence[rrb.Container] = (),
+    metadata_tab: bool = False,
+) -> rrb.Blueprint:
     """3D scene above the depth views on the left, tabs of plots on the right (joint positions
     open). Without a ``depth_panel`` the stored depth sits beside the metadata, else
     ``metadata_tab`` puts it in a tab; ``tabs_extra`` / ``tabs_more`` go to :func:`episode_tabs`."""
@@ -300,11 +421,15 @@ def episode_blueprint(ep: EpisodeData, depth_panel: rrb.Container | None = None,
         depth_panel = rrb.Horizontal(depth_view(DEPTH_TRUTH, "depth (stored)"), meta)
     tabs = [*episode_tabs(tabs_extra, tabs_more), *last_tabs, *([rrb.Vertical(meta, name="metadata")] if metadata_tab else [])]
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(scene_view(ep), depth_panel, row_shares=[1, 1]), rrb.Tabs(*tabs, active_tab=0),
-                       column_shares=[3, 2]),
-        rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(timeline=TIME),
-        auto_views=False, auto_layout=False,
-    )  # fmt: skip
+        rrb.Horizontal(
+            rrb.Vertical(scene_view(ep), depth_panel, row_shares=[1, 1]), rrb.Tabs(*tabs, active_tab=0), column_shares=[3, 2]
+        ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=TIME),
+        auto_views=False,
+        auto_layout=False,
+    )
 
 
 # ---------------------------------------------------------------- where the recording goes
@@ -323,12 +448,12 @@ class Sink:
 
     def __post_init__(self):
         if self.mode not in SINKS:
-            raise ValueError(f"unknown sink {self.mode!r}; choose one of {', '.join(SINKS)}")
+            raise UsageError(f"unknown sink {self.mode!r}; choose one of {', '.join(SINKS)}")
         if self.mode == "save":
             if self.path is None:
-                raise ValueError("saving needs a file name (--save out.rrd)")
+                raise UsageError("saving needs a file name (--save out.rrd)")
             if Path(self.path).is_dir():
-                raise ValueError(f"--save {self.path} is a directory; give a file name such as episode.rrd")
+                raise UsageError(f"--save {self.path} is a directory; give a file name such as episode.rrd")
 
 
 @dataclass
@@ -375,12 +500,12 @@ def record(sink: Sink, blueprint: rrb.Blueprint, name: str, fill: Callable[[rr.R
     if sink.mode == "serve":
         for port, flag in ((sink.grpc_port, "--grpc-port"), (sink.web_port, "--web-port")):
             if not _port_free(port):  # a busy gRPC port only logs errors from a background thread
-                raise ValueError(f"port {port} is in use; pass another {flag}")
+                raise UsageError(f"port {port} is in use; pass another {flag}")
         uri = rec.serve_grpc(grpc_port=sink.grpc_port, default_blueprint=blueprint)
         try:
             rr.serve_web_viewer(web_port=sink.web_port, open_browser=False, connect_to=uri)
         except RuntimeError as e:
-            raise ValueError(f"cannot serve the web viewer on port {sink.web_port} ({e}); pass another --web-port") from None
+            raise UsageError(f"cannot serve the web viewer on port {sink.web_port} ({e}); pass another --web-port") from None
         fill(rec)
         rec.flush()
         return Recording(rec, f"http://localhost:{sink.web_port}/?url={quote(uri, safe='')}")

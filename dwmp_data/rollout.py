@@ -41,8 +41,16 @@ def run_episode(env: G1ObstacleEnv, policy: Policy, scene: SceneRecord, seed: in
         obs = nxt
         if terminated or truncated:
             break
-    return EpisodeResult(scene.family, scene.split, scene.seed, info.outcome, env.step_count, info.contact_steps,
-                         float(total), getattr(policy, "exploration", None))  # fmt: skip
+    return EpisodeResult(
+        scene.family,
+        scene.split,
+        scene.seed,
+        info.outcome,
+        env.step_count,
+        info.contact_steps,
+        float(total),
+        getattr(policy, "exploration", None),
+    )
 
 
 def episode_seeds(base_seed: int, episodes: int) -> list[int]:
@@ -69,8 +77,16 @@ def summarise(results: list[EpisodeResult]) -> dict:
     return out
 
 
-def evaluate(policy: Policy, families: list[str], split: str, episodes: int, seed: int,
-             difficulty: float = 0.0, env_cfg: EnvConfig = EnvConfig(), progress=None) -> list[EpisodeResult]:  # fmt: skip
+def evaluate(
+    policy: Policy,
+    families: list[str],
+    split: str,
+    episodes: int,
+    seed: int,
+    difficulty: float = 0.0,
+    env_cfg: EnvConfig = EnvConfig(),
+    progress=None,
+) -> list[EpisodeResult]:
     env = G1ObstacleEnv(env_cfg, seed=seed)
     results = []
     for fam in families:
@@ -79,4 +95,3 @@ def evaluate(policy: Policy, families: list[str], split: str, episodes: int, see
             if progress is not None:
                 progress(results[-1])
     return results
-

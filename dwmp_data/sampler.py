@@ -28,12 +28,11 @@ import pyarrow.parquet as pq
 
 from dwmp_data.assets import dwmp_home
 from dwmp_data.episodes import EpisodeData, EpisodeMeta
-from dwmp_data.lerobot_io import (DEPTH_KEY, EPISODE_KEYS, DatasetError, check_features, column_numpy, data_files,
-                                  episode_meta_of, episode_table, read_info)  # fmt: skip
+from dwmp_data.errors import DatasetError, UsageError
+from dwmp_data.features import DEPTH_KEY, FEATURES, MODEL_KEYS, NUMERIC_KEYS
+from dwmp_data.lerobot_io import check_features, column_numpy, data_files, episode_meta_of, episode_table, read_info
 
 CACHE_VERSION = 1
-NUMERIC_KEYS = ("observation.state", "observation.target", "observation.privileged", "action",
-                "next.reward", "next.done", "next.success")  # fmt: skip
 
 
 def fingerprint(path: Path) -> str:
@@ -90,7 +89,11 @@ def build_cache(path: Path, out: Path, log=None) -> None:
             seen[idx] = True
             for k in keys:
                 col = t.column(k)
-                arrays[k][idx] = _decode_depth(col, arrays[k].shape[1:]) if k == DEPTH_KEY else column_numpy(col).reshape(len(idx), *arrays[k].shape[1:])
+                arrays[k][idx] = (
+                    _decode_depth(col, arrays[k].shape[1:])
+                    if k == DEPTH_KEY
+                    else column_numpy(col).reshape(len(idx), *arrays[k].shape[1:])
+                )
             if log:
                 log(f"  {f.name} row group {rg}: {len(idx)} frames")
     if not seen.all():
@@ -112,7 +115,7 @@ class FrameStore:
     fps: int
 
     @classmethod
-    def open(cls, path: Path | str, cache_dir: Path | None = None, log=None) -> "FrameStore":
+    def open(cls, path: Path | str, cache_dir: Path | None = None, log=None) -> FrameStore:
         path = Path(path)
         info = read_info(path)
         cdir = (cache_dir or cache_root()) / fingerprint(path)
@@ -150,16 +153,19 @@ def read_dataset_episode(path: Path | str, episode: int, cache_dir: Path | None 
         raise DatasetError(f"{path} has no episode {episode} (it holds {have})")
     row = rows[episode]
     sl = slice(row["from"], row["to"])
-    a = {k: store.arrays[k][sl] for k in EPISODE_KEYS}
-    reward = np.array(a["next.reward"], np.float32).reshape(-1)
-    meta = EpisodeMeta(**{**dict.fromkeys(EpisodeMeta.__dataclass_fields__), **episode_meta_of(row),
-                          "scene": "", "length": len(reward), "episode_return": float(reward.sum())})  # fmt: skip
-    return EpisodeData(  # copies: writable, and independent of the cache's memory maps
-        state=np.array(a["observation.state"]), target=np.array(a["observation.target"]),
-        depth_mm=np.array(a[DEPTH_KEY]), action=np.array(a["action"]), reward=reward,
-        done=np.array(a["next.done"], bool).reshape(-1), success=np.array(a["next.success"], bool).reshape(-1),
-        privileged=np.array(a["observation.privileged"]), meta=meta,
-    )  # fmt: skip
+    # copies: writable, and independent of the cache's memory maps
+    arrays = {f.field: f.from_store(store.arrays[f.key][sl]) for f in FEATURES}
+    reward = arrays["reward"]
+    meta = EpisodeMeta(
+        **{
+            **dict.fromkeys(EpisodeMeta.__dataclass_fields__),
+            **episode_meta_of(row),
+            "scene": "",
+            "length": len(reward),
+            "episode_return": float(reward.sum()),
+        }
+    )
+    return EpisodeData(**arrays, meta=meta)
 
 
 def episode_key(row: dict) -> int:
@@ -180,8 +186,12 @@ class WindowFilter:
     def accepts(self, row: dict) -> bool:
         return all(
             allowed is None or row.get(name) in allowed
-            for name, allowed in (("family", self.families), ("split", self.splits), ("phase", self.phases),
-                                  ("outcome", self.outcomes))  # fmt: skip
+            for name, allowed in (
+                ("family", self.families),
+                ("split", self.splits),
+                ("phase", self.phases),
+                ("outcome", self.outcomes),
+            )
         )
 
 
@@ -196,7 +206,7 @@ class WindowSampler:
 
     store: FrameStore
     seq_len: int = 32
-    keys: tuple[str, ...] = ("observation.state", "observation.target", DEPTH_KEY, "action", "next.reward")
+    keys: tuple[str, ...] = MODEL_KEYS
     filter: WindowFilter = field(default_factory=WindowFilter)
     part: str = "train"
     val_fraction: float = 0.1
@@ -205,12 +215,12 @@ class WindowSampler:
 
     def __post_init__(self):
         if self.seq_len < 1:
-            raise ValueError(f"seq_len must be >= 1, got {self.seq_len}")
+            raise UsageError(f"seq_len must be >= 1, got {self.seq_len}")
         missing = [k for k in self.keys if k not in self.store.arrays]
         if missing:
             raise DatasetError(f"{self.store.path} has no feature(s) {missing}; it has {sorted(self.store.arrays)}")
         if self.part not in ("train", "val", "all"):
-            raise ValueError(f"part must be train, val or all, got {self.part!r}")
+            raise UsageError(f"part must be train, val or all, got {self.part!r}")
         cut = int(self.val_fraction * 1000)
         eps = []
         for row in self.store.episodes:

@@ -20,7 +20,7 @@ class StopRequest:
         self.on_request = on_request
         self._prev: dict = {}
 
-    def __enter__(self) -> "StopRequest":
+    def __enter__(self) -> StopRequest:
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._prev[sig] = signal.signal(sig, self._handle)
         return self

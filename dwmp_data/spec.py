@@ -15,16 +15,36 @@ import numpy as np
 #: The 29 actuated joints in MJCF qpos / actuator order, equal to the walking policy's
 #: ``dof_names`` metadata (checked by a test against the ONNX file).
 JOINT_NAMES: tuple[str, ...] = (
-    "left_hip_pitch_joint", "left_hip_roll_joint", "left_hip_yaw_joint",
-    "left_knee_joint", "left_ankle_pitch_joint", "left_ankle_roll_joint",
-    "right_hip_pitch_joint", "right_hip_roll_joint", "right_hip_yaw_joint",
-    "right_knee_joint", "right_ankle_pitch_joint", "right_ankle_roll_joint",
-    "waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint",
-    "left_shoulder_pitch_joint", "left_shoulder_roll_joint", "left_shoulder_yaw_joint",
-    "left_elbow_joint", "left_wrist_roll_joint", "left_wrist_pitch_joint", "left_wrist_yaw_joint",
-    "right_shoulder_pitch_joint", "right_shoulder_roll_joint", "right_shoulder_yaw_joint",
-    "right_elbow_joint", "right_wrist_roll_joint", "right_wrist_pitch_joint", "right_wrist_yaw_joint",
-)  # fmt: skip
+    "left_hip_pitch_joint",
+    "left_hip_roll_joint",
+    "left_hip_yaw_joint",
+    "left_knee_joint",
+    "left_ankle_pitch_joint",
+    "left_ankle_roll_joint",
+    "right_hip_pitch_joint",
+    "right_hip_roll_joint",
+    "right_hip_yaw_joint",
+    "right_knee_joint",
+    "right_ankle_pitch_joint",
+    "right_ankle_roll_joint",
+    "waist_yaw_joint",
+    "waist_roll_joint",
+    "waist_pitch_joint",
+    "left_shoulder_pitch_joint",
+    "left_shoulder_roll_joint",
+    "left_shoulder_yaw_joint",
+    "left_elbow_joint",
+    "left_wrist_roll_joint",
+    "left_wrist_pitch_joint",
+    "left_wrist_yaw_joint",
+    "right_shoulder_pitch_joint",
+    "right_shoulder_roll_joint",
+    "right_shoulder_yaw_joint",
+    "right_elbow_joint",
+    "right_wrist_roll_joint",
+    "right_wrist_pitch_joint",
+    "right_wrist_yaw_joint",
+)
 NUM_JOINTS = len(JOINT_NAMES)
 JOINT_INDEX = {name: i for i, name in enumerate(JOINT_NAMES)}
 
@@ -40,20 +60,24 @@ JOINT_GROUPS: dict[str, tuple[str, ...]] = {
 #: Nominal standing pose of the walking policy (rad); joints not listed are 0.
 DEFAULT_JOINT_POS: np.ndarray = np.zeros(NUM_JOINTS)
 for _name, _val in {
-    "left_hip_pitch_joint": -0.312, "right_hip_pitch_joint": -0.312,
-    "left_knee_joint": 0.669, "right_knee_joint": 0.669,
-    "left_ankle_pitch_joint": -0.363, "right_ankle_pitch_joint": -0.363,
-    "left_shoulder_pitch_joint": 0.2, "right_shoulder_pitch_joint": 0.2,
-    "left_shoulder_roll_joint": 0.2, "right_shoulder_roll_joint": -0.2,
-    "left_elbow_joint": 0.6, "right_elbow_joint": 0.6,
-}.items():  # fmt: skip
+    "left_hip_pitch_joint": -0.312,
+    "right_hip_pitch_joint": -0.312,
+    "left_knee_joint": 0.669,
+    "right_knee_joint": 0.669,
+    "left_ankle_pitch_joint": -0.363,
+    "right_ankle_pitch_joint": -0.363,
+    "left_shoulder_pitch_joint": 0.2,
+    "right_shoulder_pitch_joint": 0.2,
+    "left_shoulder_roll_joint": 0.2,
+    "right_shoulder_roll_joint": -0.2,
+    "left_elbow_joint": 0.6,
+    "right_elbow_joint": 0.6,
+}.items():
     DEFAULT_JOINT_POS[JOINT_INDEX[_name]] = _val
 DEFAULT_JOINT_POS.setflags(write=False)
 
 #: Actuator effort limits (N m), legs 88/139/88/139/50/50, waist 88/50/50, arms 25x5 + 5/5.
-EFFORT_LIMITS: np.ndarray = np.array(
-    [88, 139, 88, 139, 50, 50] * 2 + [88, 50, 50] + [25, 25, 25, 25, 25, 5, 5] * 2, dtype=float
-)
+EFFORT_LIMITS: np.ndarray = np.array([88, 139, 88, 139, 50, 50] * 2 + [88, 50, 50] + [25, 25, 25, 25, 25, 5, 5] * 2, dtype=float)
 EFFORT_LIMITS.setflags(write=False)
 
 CONTROL_HZ = 50
@@ -140,10 +164,14 @@ STATE = Layout(
         Block("lin_vel_b", XYZ, "m/s", "base linear velocity in the base frame"),
         Block("ang_vel_b", XYZ, "rad/s", "base angular velocity in the base frame"),
         Block("prev_action", JOINT_NAMES, "rad", "joint targets applied at the previous step"),
-        Block("gait_clock", ("sin_left", "sin_right", "cos_left", "cos_right"), "1",
-              "gait phase of the controller in the loop (sin, cos per foot)"),
+        Block(
+            "gait_clock",
+            ("sin_left", "sin_right", "cos_left", "cos_right"),
+            "1",
+            "gait phase of the controller in the loop (sin, cos per foot)",
+        ),
     ),
-)  # fmt: skip
+)
 
 #: Target position relative to the base: in the heading (yaw-only) frame, so that a crouch or
 #: lean does not rotate it; z is target height minus base height.
@@ -164,10 +192,7 @@ PRIVILEGED = Layout(
         Block("base_pos_w", XYZ, "m", "pelvis position, world frame"),
         Block("base_quat_w", ("w", "x", "y", "z"), "1", "pelvis orientation, world frame"),
         Block("target_w", XYZ, "m", "target, world frame"),
-        *(
-            Block(f"obstacle{i}", OBSTACLE_FIELDS, "m|rad", f"obstacle primitive {i}")
-            for i in range(MAX_PRIMITIVES)
-        ),
+        *(Block(f"obstacle{i}", OBSTACLE_FIELDS, "m|rad", f"obstacle primitive {i}") for i in range(MAX_PRIMITIVES)),
     ),
 )
 
@@ -181,6 +206,7 @@ def wire_signature(depth_shape: tuple[int, int] = DEPTH_SHAPE) -> str:
     reader refuses data of another wire format instead of misreading it."""
     import hashlib
 
-    text = "|".join([*STATE.names, *TARGET.names, *ACTION.names, *PRIVILEGED.names,
-                     f"depth{tuple(depth_shape)}mm far{DEPTH_FAR}"])  # fmt: skip
+    text = "|".join(
+        [*STATE.names, *TARGET.names, *ACTION.names, *PRIVILEGED.names, f"depth{tuple(depth_shape)}mm far{DEPTH_FAR}"]
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:16]

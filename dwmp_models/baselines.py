@@ -12,21 +12,20 @@ Both share the RSSM core, the conv encoder/decoder and the loss conventions of D
 from __future__ import annotations
 
 import torch
-from torch import nn
 
 from dwmp_models.batch import ACTION_DIM, PROP_DIM, Batch
+from dwmp_models.config import WorldModelConfig
 from dwmp_models.depth_dreamer import RSSM, DepthDreamer, pixel_sq_error, shift_actions
 from dwmp_models.layers import ConvDecoder, ConvEncoder, gaussian_params, kl_diag, masked_mean, mlp
-from dwmp_models.world_model import WorldModelConfig
+from dwmp_models.world_model import SequenceWorldModel, WorldModel
 
 
-class DreamerRSSM(nn.Module):
+class DreamerRSSM(SequenceWorldModel):
     kind = "dreamer"
-    can_imagine = True
 
     def __init__(self, cfg: WorldModelConfig):
-        super().__init__()
-        self.cfg = rc = cfg.rssm()
+        super().__init__(cfg)
+        self.rc = rc = cfg.rssm()
         self.depth_enc = ConvEncoder(rc.channels, cfg.depth_shape)
         self.prop_enc = mlp(PROP_DIM, rc.hidden, rc.hidden, 1)
         self.rssm = RSSM(self.depth_enc.out_dim + rc.hidden, ACTION_DIM, rc)
@@ -50,10 +49,16 @@ class DreamerRSSM(nn.Module):
         prop_rec = masked_mean((self.prop_dec(feat) - batch.prop).square().sum(-1), m)
         rew = masked_mean((self.reward_head(feat).squeeze(-1) - batch.reward).square(), m)
         kl_loss, kl = self.rssm.kl_loss(st, m)
-        loss = depth_rec + prop_rec + self.cfg.w_reward * rew + self.cfg.beta * kl_loss
+        loss = depth_rec + prop_rec + self.rc.w_reward * rew + self.rc.beta * kl_loss
         n_pix = batch.depth.shape[-1] * batch.depth.shape[-2]
-        return loss, {"depth_rec": depth_rec, "depth_mse": depth_rec / n_pix, "prop_rec": prop_rec,
-                      "reward": rew, "kl": kl, "loss": loss}  # fmt: skip
+        return loss, {
+            "depth_rec": depth_rec,
+            "depth_mse": depth_rec / n_pix,
+            "prop_rec": prop_rec,
+            "reward": rew,
+            "kl": kl,
+            "loss": loss,
+        }
 
     @torch.no_grad()
     def posterior(self, batch: Batch) -> dict:
@@ -64,7 +69,9 @@ class DreamerRSSM(nn.Module):
     @torch.no_grad()
     def rollout(self, start: dict, horizon: int, actions: torch.Tensor | None = None) -> dict:
         """Prior only from ``start`` (B, ...), fed the logged actions (B, horizon, A) = a_t .. a_{t+K-1}."""
-        assert actions is not None and actions.shape[1:] == (horizon, ACTION_DIM), "the Dreamer baseline imagines with the logged actions"
+        assert actions is not None and actions.shape[1:] == (horizon, ACTION_DIM), (
+            "the Dreamer baseline imagines with the logged actions"
+        )
         im = self.rssm.imagine(start["h"], start["s"], actions)
         return {"h": im["h"], "s": im["s"]}
 
@@ -73,18 +80,8 @@ class DreamerRSSM(nn.Module):
         feat = DepthDreamer.features(state)
         return {"depth": self.depth_dec(feat), "prop": self.prop_dec(feat)}
 
-    @torch.no_grad()
-    def reconstruct(self, batch: Batch) -> dict:
-        return self.decode(self.posterior(batch))
-
-    @torch.no_grad()
-    def imagine(self, batch: Batch, context: int, horizon: int) -> dict:
-        """Posterior over [0, context), then the prior fed the logged actions a_{c-1 .. c+K-2}."""
-        B, T = batch.shape
-        assert 1 <= context and context + horizon - 1 <= T, f"context {context} + horizon {horizon} vs window {T}"
-        post = self.posterior(batch.slice(0, context))
-        acts = batch.action[:, context - 1 : context - 1 + horizon]
-        return self.decode(self.rollout({k: v[:, -1] for k, v in post.items()}, horizon, acts))
+    def window_features(self, batch: Batch) -> torch.Tensor:
+        return DepthDreamer.features(self.posterior(batch))
 
     def initial_state(self, batch: int, device=None) -> dict:
         h, s = self.rssm.initial(batch, device)
@@ -95,24 +92,26 @@ class DreamerRSSM(nn.Module):
         h, s, _, _ = self.rssm.obs_step(state["h"], state["s"], prev_action, self._embed(prop, depth), sample=False)
         return torch.cat([s, h], -1), {"h": h, "s": s}
 
+    def transition_modules(self) -> list:
+        return [self.rssm.inp, self.rssm.gru, self.rssm.prior_net]
 
-class FrameVAE(nn.Module):
+
+class FrameVAE(WorldModel):
     kind = "vae"
-    can_imagine = False
 
     def __init__(self, cfg: WorldModelConfig):
-        super().__init__()
-        self.cfg = rc = cfg.rssm()
+        super().__init__(cfg)
+        self.rc = rc = cfg.rssm()
         self.encoder = ConvEncoder(rc.channels, cfg.depth_shape)
         self.head = mlp(self.encoder.out_dim, 2 * rc.stoch, rc.hidden, 1)
         self.decoder = ConvDecoder(rc.stoch, self.encoder)
 
     @property
     def feature_dim(self) -> int:
-        return PROP_DIM + self.cfg.stoch
+        return PROP_DIM + self.rc.stoch
 
     def _posterior(self, depth):
-        return gaussian_params(self.head(self.encoder(depth)), self.cfg.min_std)
+        return gaussian_params(self.head(self.encoder(depth)), self.rc.min_std)
 
     def forward(self, batch: Batch):
         mean, std = self._posterior(batch.depth)
@@ -120,7 +119,7 @@ class FrameVAE(nn.Module):
         rec = masked_mean(pixel_sq_error(self.decoder(s), batch.depth), batch.mask)
         raw = kl_diag(mean, std, torch.zeros_like(mean), torch.ones_like(std))
         kl = masked_mean(raw, batch.mask)
-        loss = rec + self.cfg.beta * masked_mean(raw.clamp_min(self.cfg.free_nats), batch.mask)
+        loss = rec + self.rc.beta * masked_mean(raw.clamp_min(self.rc.free_nats), batch.mask)
         n_pix = batch.depth.shape[-1] * batch.depth.shape[-2]
         return loss, {"depth_rec": rec, "depth_mse": rec / n_pix, "kl": kl, "loss": loss}
 
@@ -128,8 +127,9 @@ class FrameVAE(nn.Module):
     def reconstruct(self, batch: Batch) -> dict:
         return {"depth": self.decoder(self._posterior(batch.depth)[0]), "prop": None}
 
-    def imagine(self, batch: Batch, context: int, horizon: int) -> dict:
-        raise ValueError("the per-frame VAE has no temporal model: it cannot imagine (use dwmp or dreamer)")
+    @torch.no_grad()
+    def window_features(self, batch: Batch) -> torch.Tensor:
+        return torch.cat([batch.prop, self._posterior(batch.depth)[0]], -1)
 
     def initial_state(self, batch: int, device=None) -> dict:
         return {}
@@ -137,3 +137,6 @@ class FrameVAE(nn.Module):
     def encode_step(self, state: dict, prop, depth, prev_action=None):
         assert prop.shape[-1] == PROP_DIM, f"proprioception {tuple(prop.shape)}, expected last dim {PROP_DIM}"
         return torch.cat([prop, self._posterior(depth)[0]], -1), state
+
+    def transition_modules(self) -> list:
+        return []  # no temporal model

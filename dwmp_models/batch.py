@@ -13,14 +13,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dwmp_data.lerobot_io import DEPTH_KEY
+from dwmp_data.errors import DatasetError
+from dwmp_data.features import ACTION_KEY, DEPTH_KEY, MODEL_KEYS, REWARD_KEY, STATE_KEY, TARGET_KEY
 from dwmp_data.sampler import FrameStore
 from dwmp_data.spec import ACTION, DEPTH_FAR, STATE, TARGET
 
 PROP_NAMES: tuple[str, ...] = (*STATE.names, *TARGET.names)
 PROP_DIM = len(PROP_NAMES)
 ACTION_DIM = ACTION.size
-WINDOW_KEYS = ("observation.state", "observation.target", DEPTH_KEY, "action", "next.reward")
+WINDOW_KEYS = MODEL_KEYS  # what the sampler reads for the models
 #: Normalised inputs are clipped here: a slot constant in the training data (std floored) must
 #: not explode when it moves at test time.
 NORM_CLIP = 10.0
@@ -37,14 +38,14 @@ class Normalizer:
     action_std: np.ndarray
 
     @classmethod
-    def fit(cls, store: FrameStore, episodes: list[dict], chunk: int = 65536) -> "Normalizer":
+    def fit(cls, store: FrameStore, episodes: list[dict], chunk: int = 65536) -> Normalizer:
         """Streaming moments over the given episodes (memory-mapped; any dataset size)."""
         acc = {k: [np.zeros(d), np.zeros(d), 0] for k, d in (("prop", PROP_DIM), ("action", ACTION_DIM))}
         for row in episodes:
             for s in range(row["from"], row["to"], chunk):
                 e = min(s + chunk, row["to"])
-                prop = np.concatenate([store.arrays["observation.state"][s:e], store.arrays["observation.target"][s:e]], 1)
-                for k, x in (("prop", prop), ("action", store.arrays["action"][s:e])):
+                prop = np.concatenate([store.arrays[STATE_KEY][s:e], store.arrays[TARGET_KEY][s:e]], 1)
+                for k, x in (("prop", prop), ("action", store.arrays[ACTION_KEY][s:e])):
                     x = x.astype(np.float64)
                     acc[k][0] += x.sum(0)
                     acc[k][1] += np.square(x).sum(0)
@@ -52,7 +53,7 @@ class Normalizer:
         out = {}
         for k, (s1, s2, n) in acc.items():
             if n == 0:
-                raise ValueError("no frames to compute normalisation statistics from")
+                raise DatasetError("no frames to compute normalisation statistics from")
             mean = s1 / n
             std = np.sqrt(np.maximum(s2 / n - mean**2, 0.0))
             out[f"{k}_mean"] = mean.astype(np.float32)
@@ -63,11 +64,15 @@ class Normalizer:
         return {k: getattr(self, k).tolist() for k in ("prop_mean", "prop_std", "action_mean", "action_std")}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Normalizer":
+    def from_dict(cls, d: dict) -> Normalizer:
         norm = cls(**{k: np.asarray(v, np.float32) for k, v in d.items()})
         if norm.prop_mean.shape != (PROP_DIM,) or norm.action_mean.shape != (ACTION_DIM,):
-            raise ValueError(f"normaliser sizes {norm.prop_mean.shape}/{norm.action_mean.shape} do not match the "
-                             f"wire format ({PROP_DIM} proprio, {ACTION_DIM} action slots)")  # fmt: skip
+            from dwmp_models.checkpoint import CheckpointError  # here: checkpoint imports this module
+
+            raise CheckpointError(
+                f"normaliser sizes {norm.prop_mean.shape}/{norm.action_mean.shape} do not match the "
+                f"wire format ({PROP_DIM} proprio, {ACTION_DIM} action slots)"
+            )
         return norm
 
     def prop(self, state: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -98,18 +103,18 @@ class Batch:
     mask: torch.Tensor
 
     @classmethod
-    def from_windows(cls, w: dict[str, np.ndarray], norm: Normalizer, device: str | torch.device = "cpu") -> "Batch":
-        state, target = w["observation.state"], w["observation.target"]
+    def from_windows(cls, w: dict[str, np.ndarray], norm: Normalizer, device: str | torch.device = "cpu") -> Batch:
+        state, target = w[STATE_KEY], w[TARGET_KEY]
         assert state.ndim == 3 and state.shape[-1] == STATE.size, f"state {state.shape}"
         assert target.shape[:2] == state.shape[:2] and target.shape[-1] == TARGET.size, f"target {target.shape}"
         assert w[DEPTH_KEY].shape[:2] == state.shape[:2], f"depth {w[DEPTH_KEY].shape}"
         is_pad = w.get("is_pad", np.zeros(state.shape[:2], bool))
-        t = lambda x: torch.from_numpy(np.ascontiguousarray(x)).to(device)  # noqa: E731
+        t = lambda x: torch.from_numpy(np.ascontiguousarray(x)).to(device)
         return cls(
             prop=t(norm.prop(state, target)),
             depth=t(depth_unit(w[DEPTH_KEY])),
-            action=t(norm.action(w["action"])),
-            reward=t(np.asarray(w["next.reward"], np.float32).reshape(state.shape[:2])),
+            action=t(norm.action(w[ACTION_KEY])),
+            reward=t(np.asarray(w[REWARD_KEY], np.float32).reshape(state.shape[:2])),
             mask=t((~is_pad).astype(np.float32)),
         )
 
@@ -117,5 +122,5 @@ class Batch:
     def shape(self) -> tuple[int, int]:
         return tuple(self.prop.shape[:2])
 
-    def slice(self, start: int, stop: int) -> "Batch":
+    def slice(self, start: int, stop: int) -> Batch:
         return Batch(*(getattr(self, f)[:, start:stop] for f in ("prop", "depth", "action", "reward", "mask")))

@@ -17,16 +17,18 @@ from pathlib import Path
 
 import torch
 
+from dwmp_data.errors import DwmpError
 from dwmp_data.lerobot_io import read_info
 from dwmp_data.spec import wire_signature
 from dwmp_models.batch import Normalizer
-from dwmp_models.world_model import WorldModelConfig, build_world_model
+from dwmp_models.config import WorldModelConfig
+from dwmp_models.factory import build_world_model
 
 FORMAT = "dwmp-world-model-v1"
 LAST = "last.pt"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(DwmpError, ValueError):
     """A checkpoint is missing, damaged, or does not fit the data / code it is used with."""
 
 
@@ -61,13 +63,19 @@ def load_checkpoint(path: Path | str) -> dict:
     try:
         ck = torch.load(f, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError) as e:
-        raise CheckpointError(f"{f} is damaged or not a checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+        raise CheckpointError(
+            f"{f} is damaged or not a checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+        ) from None
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{f} is not a dwmp world-model checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})")
+        raise CheckpointError(
+            f"{f} is not a dwmp world-model checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})"
+        )
     cfg = WorldModelConfig.from_dict(ck["model_config"])
     if ck.get("wire") != wire_signature(cfg.depth_shape):
-        raise CheckpointError(f"{f} was trained on another observation wire format "
-                              f"({ck.get('wire')} vs this dwmp's {wire_signature(cfg.depth_shape)}); retrain it")  # fmt: skip
+        raise CheckpointError(
+            f"{f} was trained on another observation wire format "
+            f"({ck.get('wire')} vs this dwmp's {wire_signature(cfg.depth_shape)}); retrain it"
+        )
     return ck
 
 
@@ -78,5 +86,7 @@ def load_world_model(path: Path | str, device: str = "cpu"):
     try:
         model.load_state_dict(ck["model"])
     except RuntimeError as e:
-        raise CheckpointError(f"{checkpoint_file(path)}: weights do not match its config ({str(e).splitlines()[0][:200]})") from None
+        raise CheckpointError(
+            f"{checkpoint_file(path)}: weights do not match its config ({str(e).splitlines()[0][:200]})"
+        ) from None
     return model.to(device).eval(), Normalizer.from_dict(ck["normalizer"]), ck

@@ -13,7 +13,8 @@ Loss per valid step: sum over pixels of the squared depth error (a unit Gaussian
 constants), squared reward error, and beta * KL(q || p). Free nats: the KL is not pushed below
 ``free_nats`` (DreamerV3, 1 nat) so the posterior keeps information. KL balancing (DreamerV3):
 ``kl_balance`` of the gradient trains the prior toward the posterior, the rest regularises the
-posterior; 0.5 is the plain KL of the paper's equation.
+posterior; 0.5 gives the plain KL's gradient (the logged value is twice the clamped KL: both
+balanced terms carry its full value).
 """
 
 from __future__ import annotations
@@ -29,15 +30,17 @@ from dwmp_models.layers import ConvDecoder, ConvEncoder, gaussian_params, kl_dia
 
 @dataclass(frozen=True)
 class RSSMConfig:
-    stoch: int = 16
-    deter: int = 128
-    hidden: int = 256
-    channels: tuple[int, ...] = (16, 32, 64, 128)
-    beta: float = 1.0
-    free_nats: float = 1.0
-    kl_balance: float = 0.8
-    w_reward: float = 1.0
-    min_std: float = 0.1
+    """Built by ``WorldModelConfig.rssm()``, whose fields hold the defaults and their meaning."""
+
+    stoch: int
+    deter: int
+    hidden: int
+    channels: tuple[int, ...]
+    beta: float
+    free_nats: float
+    kl_balance: float
+    w_reward: float
+    min_std: float = 0.1  # floor of the prior / posterior std (DreamerV1's 0.1; not a WorldModelConfig field)
 
 
 def shift_actions(a: torch.Tensor) -> torch.Tensor:
@@ -80,7 +83,8 @@ class RSSM(nn.Module):
         """Posterior roll over a window: embed (B, T, E), prev_action (B, T, A) = a_{t-1}."""
         B, T = embed.shape[:2]
         assert embed.shape[-1] == self.embed_dim and prev_action.shape[:2] == (B, T), (
-            f"embed {tuple(embed.shape)} prev_action {tuple(prev_action.shape)}")  # fmt: skip
+            f"embed {tuple(embed.shape)} prev_action {tuple(prev_action.shape)}"
+        )
         h, s = state if state is not None else self.initial(B, embed.device)
         out = {k: [] for k in ("h", "s", "post_mean", "post_std", "prior_mean", "prior_std")}
         for t in range(T):
@@ -107,7 +111,9 @@ class RSSM(nn.Module):
         to_prior = kl_diag(qm.detach(), qs.detach(), pm, ps).clamp_min(free)
         to_post = kl_diag(qm, qs, pm.detach(), ps.detach()).clamp_min(free)
         b = self.cfg.kl_balance
-        loss = masked_mean(2 * (b * to_prior + (1 - b) * to_post), mask)  # = KL when b = 0.5
+        # Both terms have the KL's value: the loss reads 2 max(KL, free) for every b, and its gradient is
+        # 2b of the KL's toward the prior and 2(1-b) toward the posterior (exactly the KL's at b = 0.5).
+        loss = masked_mean(2 * (b * to_prior + (1 - b) * to_post), mask)
         return loss, masked_mean(raw, mask)
 
 
@@ -135,7 +141,8 @@ class DepthDreamer(nn.Module):
     def loss(self, depth, reward, mask, prev_action, sample: bool = True):
         """Eq. (rssm_loss) on windows; returns the loss, its terms and the posterior states."""
         assert depth.dim() == 4 and reward.shape == depth.shape[:2] == mask.shape, (
-            f"depth {tuple(depth.shape)} reward {tuple(reward.shape)} mask {tuple(mask.shape)}")  # fmt: skip
+            f"depth {tuple(depth.shape)} reward {tuple(reward.shape)} mask {tuple(mask.shape)}"
+        )
         st = self.rssm.observe(self.encoder(depth), prev_action, sample)
         feat = self.features(st)
         rec = self.decoder(feat)

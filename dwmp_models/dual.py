@@ -17,21 +17,19 @@ and rolls the RSSM prior with it: no observation of either modality enters after
 from __future__ import annotations
 
 import torch
-from torch import nn
 
 from dwmp_models.batch import Batch
+from dwmp_models.config import WorldModelConfig
 from dwmp_models.depth_dreamer import DepthDreamer, shift_actions
 from dwmp_models.koopman import KoopmanModel
-from dwmp_models.world_model import WorldModelConfig
+from dwmp_models.world_model import SequenceWorldModel
 
 
-class DualWorldModel(nn.Module):
+class DualWorldModel(SequenceWorldModel):
     kind = "dwmp"
-    can_imagine = True
 
     def __init__(self, cfg: WorldModelConfig):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         self.koopman = KoopmanModel(cfg.koopman())
         self.visual = DepthDreamer(cfg.rssm(), action_dim=cfg.latent_dim, depth_shape=cfg.depth_shape)
 
@@ -73,16 +71,9 @@ class DualWorldModel(nn.Module):
         """Depth from [s, h] and proprioception psi(z), for states of any leading shape."""
         return {"depth": self.visual.decoder(DepthDreamer.features(state)), "prop": self.koopman.decode(state["z"])}
 
-    @torch.no_grad()
-    def reconstruct(self, batch: Batch) -> dict:
-        return self.decode(self.posterior(batch))
-
-    @torch.no_grad()
-    def imagine(self, batch: Batch, context: int, horizon: int) -> dict:
-        """Posterior over steps [0, context), then ``horizon`` prior steps driven by K^k z^prop."""
-        assert 1 <= context <= batch.shape[1], f"context {context} vs window {batch.shape}"
-        post = self.posterior(batch.slice(0, context))
-        return self.decode(self.rollout({k: v[:, -1] for k, v in post.items()}, horizon))
+    def window_features(self, batch: Batch) -> torch.Tensor:
+        post = self.posterior(batch)
+        return torch.cat([post["z"], post["s"], post["h"]], -1)  # Eq. (policy_input)
 
     def initial_state(self, batch: int, device=None) -> dict:
         h, s = self.visual.rssm.initial(batch, device)
@@ -91,7 +82,17 @@ class DualWorldModel(nn.Module):
     def encode_step(self, state: dict, prop: torch.Tensor, depth: torch.Tensor, prev_action=None):
         """One control step: (B, P) proprio and (B, H, W) depth -> x_t (B, feature_dim) and the new state."""
         z = self.koopman.encode(prop)
-        h, s, post, _ = self.visual.rssm.obs_step(state["h"], state["s"], state["z_prev"],
-                                                   self.visual.encoder(depth), sample=False)  # fmt: skip
+        h, s, _post, _ = self.visual.rssm.obs_step(
+            state["h"], state["s"], state["z_prev"], self.visual.encoder(depth), sample=False
+        )
         x = torch.cat([z, s, h], -1)  # Eq. (policy_input): [z_prop, z_vis]
         return x, {"h": h, "s": s, "z_prev": z}
+
+    def transition_modules(self) -> list:
+        return [self.koopman.K, self.visual.rssm.inp, self.visual.rssm.gru, self.visual.rssm.prior_net]
+
+    def prop_prediction_error(self, prop, mask, horizons):
+        return self.koopman.predict_error(prop, mask, horizons)
+
+    def spectrum(self) -> dict:
+        return self.koopman.spectrum()

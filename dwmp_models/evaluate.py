@@ -11,36 +11,21 @@ Windows are chosen deterministically (evenly spaced anchors), so numbers are com
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 
 from dwmp_data.sampler import FrameStore, WindowFilter, WindowSampler
 from dwmp_models.batch import WINDOW_KEYS, Batch, Normalizer
+from dwmp_models.config import EvalConfig
 
 HORIZONS = (1, 2, 4, 8, 16)
 
 
-@dataclass(frozen=True)
-class EvalConfig:
-    context: int = 8
-    horizon: int = 16
-    windows: int = 64  # per group
-    batch: int = 32
-    part: str = "val"  # which episodes: val (held out from training), train or all
-    val_fraction: float = 0.1
-    by_family: bool = False
-
-    @property
-    def seq_len(self) -> int:
-        return self.context + self.horizon
-
-
 def fixed_windows(store: FrameStore, cfg: EvalConfig, filt: WindowFilter) -> WindowSampler | None:
     try:
-        s = WindowSampler(store, seq_len=cfg.seq_len, keys=WINDOW_KEYS, filter=filt, part=cfg.part,
-                          val_fraction=cfg.val_fraction, pad=False)  # fmt: skip
+        s = WindowSampler(
+            store, seq_len=cfg.seq_len, keys=WINDOW_KEYS, filter=filt, part=cfg.part, val_fraction=cfg.val_fraction, pad=False
+        )
     except ValueError:  # DatasetError: no such windows
         return None
     return s
@@ -90,9 +75,8 @@ def evaluate_sampler(model, sampler: WindowSampler, norm: Normalizer, cfg: EvalC
             for k in hs:
                 acc[f"openloop_mse@{k}"] = float(ol[k - 1])
                 acc[f"prop_pred_mse@{k}"] = float(pp[k - 1])
-        if hasattr(model, "koopman"):
-            for k, v in model.koopman.predict_error(b.prop, b.mask, tuple(hs)).items():
-                acc[f"koopman_mse@{k}"] = v
+        for k, v in model.prop_prediction_error(b.prop, b.mask, tuple(hs)).items():
+            acc[f"koopman_mse@{k}"] = v
         for key, v in acc.items():
             sums[key] = sums.get(key, 0.0) + v * B
         count += B

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from dwmp_data.episodes import EpisodeData
-from dwmp_data.lerobot_io import DEPTH_KEY
+from dwmp_data.errors import UsageError
+from dwmp_data.features import FEATURES
 from dwmp_models.batch import Batch, Normalizer
 
 
@@ -52,16 +53,15 @@ class EpisodeImagination:
 
 def episode_batch(ep: EpisodeData, norm: Normalizer, device: str | torch.device = "cpu") -> Batch:
     """The whole episode as one window (B = 1, T = len(ep))."""
-    w = {"observation.state": ep.state[None], "observation.target": ep.target[None], DEPTH_KEY: ep.depth_mm[None],
-         "action": ep.action[None], "next.reward": ep.reward[None]}  # fmt: skip
+    w = {f.key: getattr(ep, f.field)[None] for f in FEATURES if f.model_input}
     return Batch.from_windows(w, norm, device)
 
 
 def check_span(length: int, context: int, horizon: int) -> None:
     if context < 1 or horizon < 1:
-        raise ValueError(f"--context and --horizon must be >= 1 (got {context}, {horizon})")
+        raise UsageError(f"--context and --horizon must be >= 1 (got {context}, {horizon})")
     if context + horizon > length:
-        raise ValueError(f"the episode has {length} steps: --context {context} + --horizon {horizon} must fit in it")
+        raise UsageError(f"the episode has {length} steps: --context {context} + --horizon {horizon} must fit in it")
 
 
 def _np(x: torch.Tensor) -> np.ndarray:
@@ -72,8 +72,9 @@ def _select(state: dict, idx) -> dict:
     return {k: v[idx] for k, v in state.items()}
 
 
-def imagine_episode(model, batch: Batch, context: int, horizon: int, error_starts: int = 64, chunk: int = 512,
-                    threads: int | None = 1) -> EpisodeImagination:  # fmt: skip
+def imagine_episode(
+    model, batch: Batch, context: int, horizon: int, error_starts: int = 64, chunk: int = 512, threads: int | None = 1
+) -> EpisodeImagination:
     """Reconstruction, open-loop and rolling imagination of one episode ``batch`` (B = 1).
 
     ``chunk`` bounds how many rolling starts are imagined at once (memory: chunk x horizon
@@ -131,11 +132,19 @@ def _imagine(model, batch: Batch, context: int, horizon: int, error_starts: int,
     truth_d, truth_p = batch.depth[0][future], batch.prop[0][future]
     copy = batch.depth[0][es][:, None].expand_as(truth_d)
     return EpisodeImagination(
-        context, horizon, _np(rec["depth"]), _np(rec["prop"]), True,
-        openloop_frames=np.arange(context, context + horizon), openloop_depth=_np(ol["depth"][0]),
-        openloop_prop=_np(ol["prop"][0]), rolling_frames=_np(starts + horizon),
-        rolling_depth=_np(torch.cat(roll_depth)), rolling_prop=_np(torch.cat(roll_prop)), error_starts=_np(es),
+        context,
+        horizon,
+        _np(rec["depth"]),
+        _np(rec["prop"]),
+        True,
+        openloop_frames=np.arange(context, context + horizon),
+        openloop_depth=_np(ol["depth"][0]),
+        openloop_prop=_np(ol["prop"][0]),
+        rolling_frames=_np(starts + horizon),
+        rolling_depth=_np(torch.cat(roll_depth)),
+        rolling_prop=_np(torch.cat(roll_prop)),
+        error_starts=_np(es),
         depth_mse_k=_np((torch.cat(err_depth) - truth_d).square().mean((0, 2, 3))),
         copy_last_mse_k=_np((copy - truth_d).square().mean((0, 2, 3))),
         prop_mse_k=_np((torch.cat(err_prop) - truth_p).square().mean((0, 2))),
-    )  # fmt: skip
+    )

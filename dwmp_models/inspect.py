@@ -69,13 +69,22 @@ def check_wire(dataset: Path, checkpoint: Path, ck: dict) -> None:
     shape = depth_shape_of(read_info(dataset))
     ds_wire = wire_signature(shape)
     if ck.get("wire") != ds_wire:
-        raise CheckpointError(f"{checkpoint} was trained on wire format {ck.get('wire')} (depth {tuple(ck['model_config']['depth_shape'])}), "
-                              f"but {dataset} is {ds_wire} (depth {shape}); use a checkpoint trained on this format, "
-                              "or inspect without --checkpoint")  # fmt: skip
+        raise CheckpointError(
+            f"{checkpoint} was trained on wire format {ck.get('wire')} (depth {tuple(ck['model_config']['depth_shape'])}), "
+            f"but {dataset} is {ds_wire} (depth {shape}); use a checkpoint trained on this format, "
+            "or inspect without --checkpoint"
+        )
 
 
-def inspect_episode(dataset: Path | str, episode: int, sink: rre.Sink, checkpoint: Path | str | None = None,
-                    context: int = 8, horizon: int = 32, log=None) -> InspectResult:  # fmt: skip
+def inspect_episode(
+    dataset: Path | str,
+    episode: int,
+    sink: rre.Sink,
+    checkpoint: Path | str | None = None,
+    context: int = 8,
+    horizon: int = 32,
+    log=None,
+) -> InspectResult:
     """Write the inspection of ``episode`` to ``sink``. Every check (episode index, features,
     wire format, span) runs before the sink opens, so a refused inspection writes nothing."""
     dataset = Path(dataset)
@@ -122,16 +131,22 @@ def log_imagination(rec: rr.RecordingStream, ep: EpisodeData, im, norm) -> None:
     truth_prop = norm.prop(ep.state, ep.target)  # o^prop = [state, target], normalised (batch.PROP_NAMES)
     modes = [("reconstruction", RECON, frames, im.recon_depth, im.recon_prop)]
     if im.can_imagine:
-        modes += [("openloop", OPENLOOP, im.openloop_frames, im.openloop_depth, im.openloop_prop),
-                  ("rolling", ROLLING, im.rolling_frames, im.rolling_depth, im.rolling_prop)]  # fmt: skip
+        modes += [
+            ("openloop", OPENLOOP, im.openloop_frames, im.openloop_depth, im.openloop_prop),
+            ("rolling", ROLLING, im.rolling_frames, im.rolling_depth, im.rolling_prop),
+        ]
     for i, (mode, path, fr, depth, prop) in enumerate(modes):
         pred_mm = _mm(depth)
         rre.send_depth(rec, path, pred_mm, fr)
         rre.send_depth(rec, f"{ERROR}/{mode}", _abs_error_mm(pred_mm, ep.depth_mm[fr]), fr, ERROR_RANGE_MM, "magma")
         color = MODE_COLORS[i : i + 1]
-        rre.send_series(rec, f"{PRED}/error/depth_mse/{mode}", ((depth - truth_unit[fr]) ** 2).mean((1, 2)), [mode], fr, colors=color)
+        rre.send_series(
+            rec, f"{PRED}/error/depth_mse/{mode}", ((depth - truth_unit[fr]) ** 2).mean((1, 2)), [mode], fr, colors=color
+        )
         if prop is not None:
-            rre.send_series(rec, f"{PRED}/error/prop_mse/{mode}", ((prop - truth_prop[fr]) ** 2).mean(1), [mode], fr, colors=color)
+            rre.send_series(
+                rec, f"{PRED}/error/prop_mse/{mode}", ((prop - truth_prop[fr]) ** 2).mean(1), [mode], fr, colors=color
+            )
         if mode != "reconstruction":
             state, target = _split_prop(norm.prop_to_raw(prop))
             k = f" ({mode}, k={im.horizon})" if mode == "rolling" else f" (open-loop from {im.context})"
@@ -146,8 +161,13 @@ def log_imagination(rec: rr.RecordingStream, ep: EpisodeData, im, norm) -> None:
             rec.send_columns(path, indexes=rre.time_columns([end]), columns=rr.Clear.columns(is_recursive=[False]))
     fr = im.rolling_frames
     err = np.abs(STATE.get(ep.state[fr], "joint_pos") - STATE.get(_split_prop(norm.prop_to_raw(im.rolling_prop))[0], "joint_pos"))
-    rre.send_series(rec, f"{PRED}/error/joint_pos", np.stack([err[:, _group_cols(g)].mean(1) for g in JOINT_GROUPS], 1),
-                    [f"{g} |q error| (k={im.horizon})" for g in JOINT_GROUPS], fr)  # fmt: skip
+    rre.send_series(
+        rec,
+        f"{PRED}/error/joint_pos",
+        np.stack([err[:, _group_cols(g)].mean(1) for g in JOINT_GROUPS], 1),
+        [f"{g} |q error| (k={im.horizon})" for g in JOINT_GROUPS],
+        fr,
+    )
     log_horizon_error(rec, im)
 
 
@@ -166,28 +186,58 @@ def log_horizon_error(rec: rr.RecordingStream, im) -> None:
     observed frame (bars side by side at each k), and the proprioception MSE."""
     k = np.arange(1, im.horizon + 1, dtype=np.float64)
     half = np.full(im.horizon, 0.4)
-    rec.log(f"{HORIZON}/depth/model", rr.BarChart(im.depth_mse_k, abscissa=k - 0.2, widths=half, color=MODE_COLORS[2]), static=True)
-    rec.log(f"{HORIZON}/depth/copy_last", rr.BarChart(im.copy_last_mse_k, abscissa=k + 0.2, widths=half, color=MODE_COLORS[0]), static=True)
-    rec.log(f"{HORIZON}/proprio/model", rr.BarChart(im.prop_mse_k, abscissa=k, widths=np.full(im.horizon, 0.8), color=MODE_COLORS[1]), static=True)
+    rec.log(
+        f"{HORIZON}/depth/model", rr.BarChart(im.depth_mse_k, abscissa=k - 0.2, widths=half, color=MODE_COLORS[2]), static=True
+    )
+    rec.log(
+        f"{HORIZON}/depth/copy_last",
+        rr.BarChart(im.copy_last_mse_k, abscissa=k + 0.2, widths=half, color=MODE_COLORS[0]),
+        static=True,
+    )
+    rec.log(
+        f"{HORIZON}/proprio/model",
+        rr.BarChart(im.prop_mse_k, abscissa=k, widths=np.full(im.horizon, 0.8), color=MODE_COLORS[1]),
+        static=True,
+    )
 
 
 def _summary(im, ck: dict, checkpoint) -> dict:
-    out = {"checkpoint": str(checkpoint), "model": ck["model_config"]["kind"], "step": ck.get("step"),
-           "trained_on": ck.get("dataset", {}).get("path"), "context": im.context, "horizon": im.horizon,
-           "recon_depth_mse": None}  # fmt: skip
+    out = {
+        "checkpoint": str(checkpoint),
+        "model": ck["model_config"]["kind"],
+        "step": ck.get("step"),
+        "trained_on": ck.get("dataset", {}).get("path"),
+        "context": im.context,
+        "horizon": im.horizon,
+        "recon_depth_mse": None,
+    }
     if im.can_imagine:
-        out.update(error_starts=len(im.error_starts), depth_mse_k=im.depth_mse_k.tolist(),
-                   copy_last_mse_k=im.copy_last_mse_k.tolist(), prop_mse_k=im.prop_mse_k.tolist())  # fmt: skip
+        out.update(
+            error_starts=len(im.error_starts),
+            depth_mse_k=im.depth_mse_k.tolist(),
+            copy_last_mse_k=im.copy_last_mse_k.tolist(),
+            prop_mse_k=im.prop_mse_k.tolist(),
+        )
     return out
 
 
 def model_markdown(summary: dict, im) -> str:
-    lines = [f"# {summary['model']} world model", "", "| field | value |", "|---|---|",
-             *[f"| {k} | {summary[k]} |" for k in ("checkpoint", "model", "step", "trained_on", "context", "horizon")]]  # fmt: skip
+    lines = [
+        f"# {summary['model']} world model",
+        "",
+        "| field | value |",
+        "|---|---|",
+        *[f"| {k} | {summary[k]} |" for k in ("checkpoint", "model", "step", "trained_on", "context", "horizon")],
+    ]
     if not im.can_imagine:
         return "\n".join([*lines, "", "This model has no temporal prior: only the reconstruction is shown."])
-    lines += ["", f"## Imagination error vs horizon ({summary['error_starts']} evenly spaced starts)", "",
-              "| k | depth MSE | copy last | proprio MSE |", "|---|---|---|---|"]  # fmt: skip
+    lines += [
+        "",
+        f"## Imagination error vs horizon ({summary['error_starts']} evenly spaced starts)",
+        "",
+        "| k | depth MSE | copy last | proprio MSE |",
+        "|---|---|---|---|",
+    ]
     for k in range(1, im.horizon + 1):
         lines.append(f"| {k} | {im.depth_mse_k[k - 1]:.5f} | {im.copy_last_mse_k[k - 1]:.5f} | {im.prop_mse_k[k - 1]:.4f} |")
     return "\n".join(lines)
@@ -199,11 +249,16 @@ def model_blueprint(ep: EpisodeData, im) -> rrb.Blueprint:
     rolling; their errors below) and the predictions drawn into the proprioception plots."""
     v = rre.depth_view
     top = [v(rre.DEPTH_TRUTH, "truth"), v(RECON, "posterior reconstruction")]
-    bottom = [rrb.TextDocumentView(origin=f"/{rre.METADATA}", name="metadata"), v(f"{ERROR}/reconstruction", "|error| reconstruction")]
+    bottom = [
+        rrb.TextDocumentView(origin=f"/{rre.METADATA}", name="metadata"),
+        v(f"{ERROR}/reconstruction", "|error| reconstruction"),
+    ]
     if im.can_imagine:
         c, k = im.context, im.horizon
         top += [v(OPENLOOP, f"open-loop (frames {c}..{c + k - 1})"), v(ROLLING, f"rolling: predicted {k} steps earlier")]
-        bottom[0] = rrb.BarChartView(origin=f"/{HORIZON}/depth", name="depth MSE vs horizon k: model | copy last", plot_legend=rrb.Corner2D.LeftTop)
+        bottom[0] = rrb.BarChartView(
+            origin=f"/{HORIZON}/depth", name="depth MSE vs horizon k: model | copy last", plot_legend=rrb.Corner2D.LeftTop
+        )
         bottom += [v(f"{ERROR}/openloop", "|error| open-loop"), v(f"{ERROR}/rolling", "|error| rolling")]
     grid = rrb.Grid(*top, *bottom, grid_columns=len(top))
 
@@ -211,9 +266,15 @@ def model_blueprint(ep: EpisodeData, im) -> rrb.Blueprint:
         rel = path.removeprefix(f"{rre.PROPRIO}/")
         return [f"{PRED}/rolling/{rel}", f"{PRED}/openloop/{rel}"] if im.can_imagine else []
 
-    errors = [rrb.TimeSeriesView(origin=f"/{PRED}/error/depth_mse", name="depth MSE per frame"),
-              rrb.TimeSeriesView(origin=f"/{PRED}/error/prop_mse", name="proprio MSE per frame (normalised)")]  # fmt: skip
-    more = {"joint positions": [rrb.TimeSeriesView(origin=f"/{PRED}/error/joint_pos", name="|q error| per group")]} if im.can_imagine else {}
+    errors = [
+        rrb.TimeSeriesView(origin=f"/{PRED}/error/depth_mse", name="depth MSE per frame"),
+        rrb.TimeSeriesView(origin=f"/{PRED}/error/prop_mse", name="proprio MSE per frame (normalised)"),
+    ]
+    more = (
+        {"joint positions": [rrb.TimeSeriesView(origin=f"/{PRED}/error/joint_pos", name="|q error| per group")]}
+        if im.can_imagine
+        else {}
+    )
     if im.can_imagine:
         errors.append(rrb.BarChartView(origin=f"/{HORIZON}/proprio", name="proprio MSE vs horizon k (normalised)"))
     first = [rrb.Vertical(*errors, rrb.TextDocumentView(origin=f"/{MODEL_META}", name="model"), name="model errors")]

@@ -27,20 +27,22 @@ from dwmp_models.layers import masked_mean, mlp
 
 @dataclass(frozen=True)
 class KoopmanConfig:
+    """Built by ``WorldModelConfig.koopman()``, whose fields hold the defaults and their meaning."""
+
     input_dim: int
-    latent_dim: int = 16
-    hidden: int = 256
-    layers: int = 2
-    pred_horizon: int = 8  # H of the multi-step term; 0 = the paper's one-step loss only
-    w_pred: float = 1.0
-    exp_clip: float = 4.0
-    identity: bool = False  # also feed x_i itself through the OFTL (not in the paper)
+    latent_dim: int
+    hidden: int
+    layers: int
+    pred_horizon: int  # H of the multi-step term; 0 = the paper's one-step loss only
+    w_pred: float
+    exp_clip: float
+    identity: bool = False  # also feed x_i itself through the OFTL (not in the paper, not a WorldModelConfig field)
 
 
 class ObservationFunctionLayer(nn.Module):
     """OFTL: x (..., n) -> [cos x, sin x, exp(min(x, clip))] (..., 3n) (or 4n with identity)."""
 
-    def __init__(self, exp_clip: float = 4.0, identity: bool = False):
+    def __init__(self, exp_clip: float, identity: bool = False):
         super().__init__()
         self.exp_clip, self.identity = exp_clip, identity
 

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from dwmp_data.errors import UsageError
 from dwmp_data.spec import DEPTH_SHAPE
 
 
@@ -31,7 +32,7 @@ class ConvEncoder(nn.Module):
         h, w = depth_shape
         n = len(channels)
         if h % (2**n) or w % (2**n):
-            raise ValueError(f"depth {depth_shape} must be divisible by 2^{n} for {n} conv layers")
+            raise UsageError(f"depth {depth_shape} must be divisible by 2^{n} for {n} conv layers")
         mods, c_in = [], 1
         for c in channels:
             mods += [nn.Conv2d(c_in, c, 4, stride=2, padding=1), nn.SiLU()]

@@ -17,43 +17,20 @@ import csv
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
+from dwmp_data.errors import ExistsError, MissingError, UsageError
 from dwmp_data.sampler import FrameStore, WindowFilter, WindowSampler
 from dwmp_data.signals import StopRequest
 from dwmp_data.spec import wire_signature
 from dwmp_models.batch import WINDOW_KEYS, Batch, Normalizer
 from dwmp_models.checkpoint import FORMAT, LAST, CheckpointError, dataset_identity, load_checkpoint, save_checkpoint
+from dwmp_models.config import PretrainConfig, WorldModelConfig
 from dwmp_models.evaluate import EvalConfig, evaluate
-from dwmp_models.world_model import WorldModelConfig, build_world_model
-
-
-@dataclass(frozen=True)
-class PretrainConfig:
-    steps: int = 20000
-    batch: int = 32
-    seq_len: int = 32
-    lr: float = 3e-4
-    grad_clip: float = 100.0
-    seed: int = 0
-    val_every: int = 500
-    ckpt_every: int = 500
-    log_every: int = 25
-    val_fraction: float = 0.1
-    families: tuple[str, ...] | None = None  # train on these families only
-    splits: tuple[str, ...] | None = None  # e.g. ("seen",): keep unseen layouts out of training
-    device: str = "cpu"
-
-    def __post_init__(self):
-        for name in ("steps", "batch", "seq_len", "val_every", "ckpt_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be cpu or cuda, got {self.device!r}")
-
+from dwmp_models.factory import build_world_model
 
 #: Settings a resumed run may change; anything else must match the checkpoint.
 RESUMABLE = frozenset({"steps", "val_every", "ckpt_every", "log_every", "device"})
@@ -100,23 +77,31 @@ def _listify(cfg: PretrainConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
-def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, cfg: PretrainConfig,
-             eval_cfg: EvalConfig | None = None, resume: bool = False, on_log=None, log=print) -> dict:  # fmt: skip
+def pretrain(
+    dataset: Path | str,
+    out: Path | str,
+    model_cfg: WorldModelConfig,
+    cfg: PretrainConfig,
+    eval_cfg: EvalConfig | None = None,
+    resume: bool = False,
+    on_log=None,
+    log=print,
+) -> dict:
     """Train (or continue) a world model; returns the run summary (also written to summary.json)."""
     dataset, out = Path(dataset), Path(out)
     rank, world = _dist(cfg.device)
     main = rank == 0
     eval_cfg = eval_cfg or EvalConfig(val_fraction=cfg.val_fraction)
     if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available here")
+        raise UsageError("--device cuda: no CUDA device is available here")
     device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if cfg.device == "cuda" else torch.device("cpu")
     if world > 1 and cfg.device == "cpu":
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", world))))
     ck_path = out / LAST
     if not resume and ck_path.exists():
-        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+        raise ExistsError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
     if resume and not ck_path.exists():
-        raise FileNotFoundError(f"--resume: no checkpoint at {ck_path}")
+        raise MissingError(f"--resume: no checkpoint at {ck_path}")
 
     # Rank 0 builds the frame cache first (others would race on it).
     if main:
@@ -126,8 +111,15 @@ def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, 
     if not main:
         store = FrameStore.open(dataset)
     filt = WindowFilter(families=cfg.families, splits=cfg.splits)
-    sampler = WindowSampler(store, seq_len=cfg.seq_len, keys=WINDOW_KEYS, filter=filt, part="train",
-                            val_fraction=cfg.val_fraction, seed=cfg.seed + rank)  # fmt: skip
+    sampler = WindowSampler(
+        store,
+        seq_len=cfg.seq_len,
+        keys=WINDOW_KEYS,
+        filter=filt,
+        part="train",
+        val_fraction=cfg.val_fraction,
+        seed=cfg.seed + rank,
+    )
     identity = dataset_identity(dataset, store.episodes)
 
     torch.manual_seed(cfg.seed + rank)
@@ -170,12 +162,21 @@ def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, 
         else:
             rng = [rng]
         if main:
-            save_checkpoint(ck_path, {
-                "format": FORMAT, "step": step, "model_config": model_cfg.to_dict(), "train_config": _listify(cfg),
-                "normalizer": norm.to_dict(), "wire": wire_signature(model_cfg.depth_shape),
-                "dataset": {"path": str(dataset), "identity": identity, "episodes": len(store.episodes)},
-                "model": model.state_dict(), "optim": opt.state_dict(), "rng": rng,
-            })  # fmt: skip
+            save_checkpoint(
+                ck_path,
+                {
+                    "format": FORMAT,
+                    "step": step,
+                    "model_config": model_cfg.to_dict(),
+                    "train_config": _listify(cfg),
+                    "normalizer": norm.to_dict(),
+                    "wire": wire_signature(model_cfg.depth_shape),
+                    "dataset": {"path": str(dataset), "identity": identity, "episodes": len(store.episodes)},
+                    "model": model.state_dict(),
+                    "optim": opt.state_dict(),
+                    "rng": rng,
+                },
+            )
 
     def validate(step: int) -> dict:
         res = evaluate(model, store, norm, eval_cfg, device) if main else {}
@@ -205,8 +206,11 @@ def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, 
             n_log += 1
             if step % cfg.log_every == 0 or step == cfg.steps:
                 dt = time.perf_counter() - t_log
-                row = {"step": step, "window_steps_per_s": n_log * window_steps / dt,
-                       **{k: float(v.detach()) for k, v in terms.items()}}  # fmt: skip
+                row = {
+                    "step": step,
+                    "window_steps_per_s": n_log * window_steps / dt,
+                    **{k: float(v.detach()) for k, v in terms.items()},
+                }
                 t_log, n_log = time.perf_counter(), 0
                 if main:
                     _append_csv(csv_path, row)
@@ -227,10 +231,18 @@ def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, 
                 break
     if tb is not None:
         tb.close()
-    summary = {"out": str(out), "model": model_cfg.kind, "step": step, "steps": cfg.steps, "interrupted": interrupted,
-               "val": last_val, "dataset": str(dataset), "episodes_train": len(sampler.episodes)}  # fmt: skip
-    if hasattr(model, "koopman"):
-        summary["koopman_spectrum"] = model.koopman.spectrum()
+    summary = {
+        "out": str(out),
+        "model": model_cfg.kind,
+        "step": step,
+        "steps": cfg.steps,
+        "interrupted": interrupted,
+        "val": last_val,
+        "dataset": str(dataset),
+        "episodes_train": len(sampler.episodes),
+    }
+    if model.spectrum() is not None:
+        summary["koopman_spectrum"] = model.spectrum()
     if main:
         (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
     if interrupted:
@@ -268,4 +280,3 @@ def _truncate_logs(csv_path: Path, val_path: Path, step: int) -> None:
     if val_path.exists():
         keep = [ln for ln in val_path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
         val_path.write_text("".join(ln + "\n" for ln in keep))
-

@@ -1,90 +1,132 @@
-"""The world-model interface shared by DWMP and its baselines, their config, and the factory.
+"""The world-model interface: what training, evaluation, inspection, export and the student use.
 
-Every model answers the same calls, so training, evaluation, inspection and the student do not
-care which one they hold:
-    forward(batch) -> (loss, terms)              training loss on windows
-    reconstruct(batch) -> {"depth", "prop"}      posterior reconstructions (B, T, ...)
-    imagine(batch, context, horizon) -> {...}    open-loop: observe ``context`` steps, then predict
-  and, where ``can_imagine`` (dwmp, dreamer), the pieces imagine is made of:
-    posterior(batch) -> state (B, T, ...)        the model state after observing each step
-    rollout(start, horizon, actions) -> state    prior only from states (B, ...); (B, K, ...) out
-    decode(state) -> {"depth", "prop"}           any leading shape
-    initial_state(B); encode_step(state, prop, depth, prev_action) -> (features, state)
-    feature_dim                                   size of the policy input x_t
+Every model (DWMP and its baselines) derives from :class:`WorldModel`; those with a temporal
+prior (dwmp, dreamer) derive from :class:`SequenceWorldModel` and can imagine open-loop. Nothing
+outside a model's own module probes it with ``hasattr``: what differs between models is a method
+here, with a default where a model may have nothing to say.
+
+Shapes: ``prop`` is normalised proprioception (..., PROP_DIM), ``depth`` depth in [0, 1] of the
+far clip (..., H, W), ``action`` normalised joint targets (..., ACTION_DIM); windows are (B, T, ...)
+(:class:`dwmp_models.batch.Batch`), control steps (B, ...).
+
+The student (the paper's Phase 2, Fig. 1) keeps adapting the encoders on its own data while the
+transition layers stay as pretrained: :meth:`WorldModel.transition_parameters` names the latter,
+:meth:`WorldModel.encoder_parameters` is everything else, and the two partition the parameters.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+import abc
 
-from dwmp_data.spec import DEPTH_SHAPE
-from dwmp_models.batch import ACTION_DIM, PROP_DIM
-from dwmp_models.depth_dreamer import RSSMConfig
-from dwmp_models.koopman import KoopmanConfig
+import torch
+from torch import nn
 
-MODEL_KINDS = ("dwmp", "dreamer", "vae")
+from dwmp_models.batch import Batch
+from dwmp_models.config import WorldModelConfig
 
-
-@dataclass(frozen=True)
-class WorldModelConfig:
-    """All world-model hyperparameters (surfaced as ``dwmp pretrain`` options; stored in checkpoints).
-
-    ``latent_dim`` sizes both the Koopman latent d_k and the stochastic state (the paper's 2/8/16).
-    """
-
-    kind: str = "dwmp"
-    latent_dim: int = 16
-    deter_dim: int = 128
-    hidden: int = 128
-    channels: tuple[int, ...] = (8, 16, 32, 64)  # conv widths: sized for <= 0.125 ms per control step
-    koopman_layers: int = 1  # hidden layers of phi and psi (one keeps the fused step under Dreamer's)
-    pred_horizon: int = 8
-    w_pred: float = 1.0
-    exp_clip: float = 4.0
-    beta: float = 1.0
-    free_nats: float = 1.0
-    kl_balance: float = 0.8
-    w_reward: float = 1.0
-    alpha_vis: float = 1.0
-    koopman_grad_from_vis: bool = False  # let L_rssm shape the Koopman latent through its action input
-    depth_shape: tuple[int, int] = DEPTH_SHAPE
-
-    def __post_init__(self):
-        if self.kind not in MODEL_KINDS:
-            raise ValueError(f"unknown model {self.kind!r}; choose one of {', '.join(MODEL_KINDS)}")
-        if self.latent_dim < 1 or self.deter_dim < 1:
-            raise ValueError(f"latent and deter sizes must be >= 1 (got {self.latent_dim}, {self.deter_dim})")
-
-    def koopman(self) -> KoopmanConfig:
-        return KoopmanConfig(input_dim=PROP_DIM, latent_dim=self.latent_dim, hidden=self.hidden,
-                             layers=self.koopman_layers, pred_horizon=self.pred_horizon, w_pred=self.w_pred, exp_clip=self.exp_clip)  # fmt: skip
-
-    def rssm(self) -> RSSMConfig:
-        return RSSMConfig(stoch=self.latent_dim, deter=self.deter_dim, hidden=self.hidden, channels=tuple(self.channels),
-                          beta=self.beta, free_nats=self.free_nats, kl_balance=self.kl_balance,
-                          w_reward=self.w_reward)  # fmt: skip
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "WorldModelConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"checkpoint model config has unknown fields {unknown} (written by a newer dwmp?)")
-        d = dict(d)
-        for k in ("channels", "depth_shape"):
-            if k in d:
-                d[k] = tuple(d[k])
-        return cls(**d)
+State = dict[str, torch.Tensor]
 
 
-def build_world_model(cfg: WorldModelConfig):
-    from dwmp_models.baselines import DreamerRSSM, FrameVAE
-    from dwmp_models.dual import DualWorldModel
+class WorldModel(nn.Module, abc.ABC):
+    """A world model of proprioception and depth, trainable on windows and steppable online."""
 
-    return {"dwmp": DualWorldModel, "dreamer": DreamerRSSM, "vae": FrameVAE}[cfg.kind](cfg)
+    kind: str  # the WorldModelConfig.kind that builds it
+
+    def __init__(self, cfg: WorldModelConfig):
+        super().__init__()
+        assert cfg.kind == self.kind, f"{type(self).__name__} built from a {cfg.kind!r} config"
+        self.cfg = cfg
+
+    @property
+    def depth_shape(self) -> tuple[int, int]:
+        return tuple(self.cfg.depth_shape)
+
+    @property
+    def can_imagine(self) -> bool:
+        return isinstance(self, SequenceWorldModel)
+
+    # ------------------------------------------------------------ training and offline use
+    @abc.abstractmethod
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Training loss on windows and its named terms (scalars)."""
+
+    @abc.abstractmethod
+    def reconstruct(self, batch: Batch) -> dict[str, torch.Tensor | None]:
+        """Posterior reconstructions ``{"depth": (B, T, H, W), "prop": (B, T, P) or None}``."""
+
+    # ------------------------------------------------------------ online: the policy input
+    @property
+    @abc.abstractmethod
+    def feature_dim(self) -> int:
+        """Size of the policy input x_t that :meth:`encode_step` returns."""
+
+    @abc.abstractmethod
+    def initial_state(self, batch: int, device=None) -> State:
+        """The carried state before the first step of an episode (tensors (batch, ...))."""
+
+    @abc.abstractmethod
+    def window_features(self, batch: Batch) -> torch.Tensor:
+        """x_t at every step of windows (B, T, feature_dim), each window started from :meth:`initial_state`:
+        the same features :meth:`encode_step` streams (what the student is trained on offline)."""
+
+    @abc.abstractmethod
+    def encode_step(
+        self, state: State, prop: torch.Tensor, depth: torch.Tensor, prev_action: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, State]:
+        """One control step: (B, P) proprio, (B, H, W) depth, (B, A) a_{t-1} -> x_t (B, feature_dim), new state."""
+
+    # ------------------------------------------------------------ what the student freezes
+    @abc.abstractmethod
+    def transition_modules(self) -> list[nn.Module | nn.Parameter]:
+        """The transition layers (K, the GRU and the prior): frozen while the student adapts the encoders."""
+
+    def transition_parameters(self) -> list[nn.Parameter]:
+        out: list[nn.Parameter] = []
+        for m in self.transition_modules():
+            out.extend([m] if isinstance(m, nn.Parameter) else m.parameters())
+        return out
+
+    def encoder_parameters(self) -> list[nn.Parameter]:
+        frozen = {id(p) for p in self.transition_parameters()}
+        return [p for p in self.parameters() if id(p) not in frozen]
+
+    # ------------------------------------------------------------ model-specific diagnostics
+    def prop_prediction_error(self, prop: torch.Tensor, mask: torch.Tensor, horizons: tuple[int, ...]) -> dict[int, float]:
+        """MSE of the model's own k-step proprioception predictor per horizon k ({} if it has none)."""
+        return {}
+
+    def spectrum(self) -> dict | None:
+        """Eigenvalues of a linear latent dynamics (None if the model has none)."""
+        return None
 
 
-__all__ = ["ACTION_DIM", "MODEL_KINDS", "PROP_DIM", "WorldModelConfig", "build_world_model"]
+class SequenceWorldModel(WorldModel):
+    """A world model with a temporal prior: it can roll forward without observations (imagine)."""
+
+    @abc.abstractmethod
+    def posterior(self, batch: Batch) -> State:
+        """The model state after observing each step of the windows, (B, T, ...)."""
+
+    @abc.abstractmethod
+    def rollout(self, start: State, horizon: int, actions: torch.Tensor | None = None) -> State:
+        """Prior only, ``horizon`` steps from states (B, ...); ``actions`` (B, horizon, A) = a_t .. a_{t+K-1}
+        for models driven by actions. Returns states (B, horizon, ...)."""
+
+    @abc.abstractmethod
+    def decode(self, state: State) -> dict[str, torch.Tensor]:
+        """Depth and proprioception from states of any leading shape."""
+
+    @torch.no_grad()
+    def reconstruct(self, batch: Batch) -> dict[str, torch.Tensor]:
+        return self.decode(self.posterior(batch))
+
+    @torch.no_grad()
+    def imagine(self, batch: Batch, context: int, horizon: int) -> dict[str, torch.Tensor]:
+        """Observe steps [0, context), then ``horizon`` prior steps (B, horizon, ...): no observation
+        enters after the context; action-driven models are fed the logged a_{c-1} .. a_{c+K-2}."""
+        T = batch.shape[1]
+        assert 1 <= context <= T, f"context {context} vs window of {T}"
+        post = self.posterior(batch.slice(0, context))
+        acts = batch.action[:, context - 1 : context - 1 + horizon]
+        start = {k: v[:, -1] for k, v in post.items()}
+        return self.decode(self.rollout(start, horizon, acts if acts.shape[1] == horizon else None))

@@ -1,4 +1,5 @@
-"""Test setup: offline, caches in temp dirs, and the real G1 assets (``dwmp assets`` installs them)."""
+"""Test setup: offline, caches in temp dirs, the real G1 assets (``dwmp assets`` installs them), and
+synthetic model inputs from ``factories`` for the unit tests that need neither simulator nor assets."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-import pytest  # noqa: E402
+import pytest
 
-from dwmp_data import assets  # noqa: E402
+from dwmp_data import assets
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -27,6 +28,37 @@ def g1_assets():
         pytest.fail(f"{e}\n(the Makefile's `make test` runs `dwmp assets` first)")
 
 
+@pytest.fixture
+def normalizer():
+    """The identity normaliser (see ``factories.make_normalizer``)."""
+    from factories import make_normalizer
+
+    return make_normalizer()
+
+
+@pytest.fixture
+def synthetic_windows():
+    """Sampler-shaped windows (B=2, T=6, 16x16 depth), the second with 2 padded steps."""
+    from factories import make_windows
+
+    return make_windows(2, 6, (16, 16), seed=0, pad=[0, 2])
+
+
+@pytest.fixture
+def synthetic_batch(synthetic_windows, normalizer):
+    from dwmp_models.batch import Batch
+
+    return Batch.from_windows(synthetic_windows, normalizer)
+
+
+@pytest.fixture
+def synthetic_episode():
+    """A short consistent ``EpisodeData`` at the wire format's depth size, for writer/IO tests."""
+    from factories import make_episode
+
+    return make_episode(8, seed=0)
+
+
 TINY = dict(families=("ceil", "narrow"), split="seen", seed=0, episodes=4)
 
 
@@ -37,8 +69,9 @@ def collect_tiny(path, workers: int = 0, episodes: int = TINY["episodes"]):
     from dwmp_data.sim.env import EnvConfig
 
     plan = CollectPlan(TINY["families"], TINY["split"], TINY["seed"])
-    return collect_to_dataset(plan, episodes, policy_factory("teacher", "all"), EnvConfig(), workers, path,
-                              "local/tiny", log=lambda *_: None)  # fmt: skip
+    return collect_to_dataset(
+        plan, episodes, policy_factory("teacher", "all"), EnvConfig(), workers, path, "local/tiny", log=lambda *_: None
+    )
 
 
 @pytest.fixture(scope="session")

@@ -60,8 +60,15 @@ def test_pinned_filenames():
 
 def test_offline_download_is_one_clear_error(tmp_path, monkeypatch):
     """An unreachable index: AssetError naming --from-wheel, and nothing installed."""
-    for k, v in {"PIP_INDEX_URL": "http://127.0.0.1:9/simple", "PIP_EXTRA_INDEX_URL": "", "PIP_FIND_LINKS": "",
-                 "PIP_NO_CACHE_DIR": "1", "PIP_RETRIES": "0", "PIP_TIMEOUT": "2", "PIP_CONFIG_FILE": "/dev/null"}.items():  # fmt: skip
+    for k, v in {
+        "PIP_INDEX_URL": "http://127.0.0.1:9/simple",
+        "PIP_EXTRA_INDEX_URL": "",
+        "PIP_FIND_LINKS": "",
+        "PIP_NO_CACHE_DIR": "1",
+        "PIP_RETRIES": "0",
+        "PIP_TIMEOUT": "2",
+        "PIP_CONFIG_FILE": "/dev/null",
+    }.items():
         monkeypatch.setenv(k, v)
     root = tmp_path / "assets"
     with pytest.raises(assets.AssetError, match="--from-wheel"):

@@ -10,8 +10,9 @@ import pytest
 
 def dwmp(*args, env=None, cwd=None):
     full = dict(os.environ, **(env or {}))
-    return subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True, text=True, env=full,
-                          cwd=cwd, timeout=600)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "cli.main", *args], capture_output=True, text=True, env=full, cwd=cwd, timeout=600
+    )
 
 
 def test_help_lists_every_command():
@@ -51,8 +52,9 @@ def test_missing_assets_say_how_to_get_them(tmp_path):
 
 def test_eval_prints_table_and_writes_json(tmp_path, g1_assets):
     out = tmp_path / "res.json"
-    r = dwmp("eval", "--policy", "teacher", "--scenes", "ceil", "--split", "seen", "--episodes", "1", "--seed", "0",
-             "--json", str(out))  # fmt: skip
+    r = dwmp(
+        "eval", "--policy", "teacher", "--scenes", "ceil", "--split", "seen", "--episodes", "1", "--seed", "0", "--json", str(out)
+    )
     assert r.returncode == 0, r.stderr
     assert "ceil" in r.stdout and "success" in r.stdout
     data = json.loads(out.read_text())

@@ -9,22 +9,39 @@ import time
 
 import numpy as np
 import pytest
+from conftest import TINY, collect_tiny
 
 from dwmp_data.collect import CollectPlan, simulate
 from dwmp_data.dataset_check import content_hash, validate
-from dwmp_data.lerobot_io import DEPTH_KEY, EpisodeWriter, _lerobot, batched_image_embedding, episode_table
+from dwmp_data.lerobot_io import DEPTH_KEY, EpisodeWriter, _lerobot, episode_table
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.spec import ACTION, STATE
-
-from conftest import TINY, collect_tiny
 
 CLI = [sys.executable, "-m", "cli.main"]
 
 
 def collect_cli(root, *extra, episodes=TINY["episodes"]):
-    return [*CLI, "collect", "--policy", "teacher", "--scenes", ",".join(TINY["families"]), "--split", TINY["split"],
-            "--episodes", str(episodes), "--seed", str(TINY["seed"]), "--root", str(root), "--repo-id", "local/tiny",
-            "--exploration", "all", *extra]  # fmt: skip
+    return [
+        *CLI,
+        "collect",
+        "--policy",
+        "teacher",
+        "--scenes",
+        ",".join(TINY["families"]),
+        "--split",
+        TINY["split"],
+        "--episodes",
+        str(episodes),
+        "--seed",
+        str(TINY["seed"]),
+        "--root",
+        str(root),
+        "--repo-id",
+        "local/tiny",
+        "--exploration",
+        "all",
+        *extra,
+    ]
 
 
 def test_stock_lerobot_reads_what_was_simulated(tiny_dataset):
@@ -131,8 +148,9 @@ def _wait_for_episodes(path, n, proc, timeout=300):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_interrupted_collection_keeps_episodes_and_resumes_exactly(sig, tiny_hash, tmp_path):
     path = tmp_path / "local" / "tiny"
-    proc = subprocess.Popen(collect_cli(tmp_path, "--workers", "1", "--checkpoint-s", "0"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        collect_cli(tmp_path, "--workers", "1", "--checkpoint-s", "0"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     _wait_for_episodes(path, 1, proc)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
@@ -168,8 +186,9 @@ def test_existing_dataset_is_never_overwritten(tiny_dataset, tiny_hash, tmp_path
 
 def test_other_schema_is_refused(tmp_path, g1_assets):
     other = tmp_path / "local" / "tiny"
-    ds = _lerobot().create("local/tiny", fps=30, features={"x": {"dtype": "float32", "shape": (2,), "names": None}},
-                           root=other, use_videos=False)  # fmt: skip
+    ds = _lerobot().create(
+        "local/tiny", fps=30, features={"x": {"dtype": "float32", "shape": (2,), "names": None}}, root=other, use_videos=False
+    )
     ds.add_frame({"x": np.zeros(2, np.float32), "task": "t"})
     ds.save_episode()
     ds.finalize()
@@ -182,9 +201,13 @@ def test_other_schema_is_refused(tmp_path, g1_assets):
 
 @pytest.mark.parametrize(
     "extra,message",
-    [(("--scenes", "ceil,lava"), "unknown scene family"), (("--policy", "student"), "unknown policy"),
-     (("--repo-id", "no-slash"), "owner/name"), (("--exploration", "5"), "exploration levels")],
-)  # fmt: skip
+    [
+        (("--scenes", "ceil,lava"), "unknown scene family"),
+        (("--policy", "student"), "unknown policy"),
+        (("--repo-id", "no-slash"), "owner/name"),
+        (("--exploration", "5"), "exploration levels"),
+    ],
+)
 def test_bad_arguments_fail_before_anything_is_written(extra, message, tmp_path):
     r = subprocess.run([*collect_cli(tmp_path), *extra], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and message in " ".join(r.stderr.split())
@@ -199,8 +222,9 @@ def test_workers_zero_and_resume_api(tmp_path, tiny_hash):
     from dwmp_data.collect import collect_to_dataset
 
     plan = CollectPlan(TINY["families"], TINY["split"], TINY["seed"])
-    res = collect_to_dataset(plan, 4, policy_factory("teacher", "all"), EnvConfig(), 0, path, "local/tiny",
-                             resume=True, log=lambda *_: None)  # fmt: skip
+    res = collect_to_dataset(
+        plan, 4, policy_factory("teacher", "all"), EnvConfig(), 0, path, "local/tiny", resume=True, log=lambda *_: None
+    )
     assert (res.skipped, res.written) == (2, 2)
     assert content_hash(path) == tiny_hash
     assert os.environ.get("HF_HUB_OFFLINE") == "1"

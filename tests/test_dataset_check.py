@@ -35,8 +35,11 @@ def test_nan_and_timestamps_are_reported(tiny_dataset, tmp_path):
     state = t.column("observation.state").combine_chunks()
     vals = state.flatten().to_numpy().copy()
     vals[5] = np.nan
-    t = t.set_column(t.schema.get_field_index("observation.state"), "observation.state",
-                     pa.FixedSizeListArray.from_arrays(pa.array(vals), state.type.list_size))  # fmt: skip
+    t = t.set_column(
+        t.schema.get_field_index("observation.state"),
+        "observation.state",
+        pa.FixedSizeListArray.from_arrays(pa.array(vals), state.type.list_size),
+    )
     ts = t.column("timestamp").to_numpy().copy()
     ts[3] += 0.5
     t = t.set_column(t.schema.get_field_index("timestamp"), "timestamp", pa.array(ts))

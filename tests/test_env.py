@@ -103,7 +103,7 @@ def test_fall_terminates(env):
 def test_timeout_truncates(g1_assets):
     env = G1ObstacleEnv(EnvConfig(max_time_s=0.2, render_depth=False))
     env.reset(make_scene("bar", "seen", 0))
-    for i in range(10):
+    for _i in range(10):
         _, _, term, trunc, info = env.step(DEFAULT_JOINT_POS.copy())
     assert trunc and not term and info.outcome == "timeout" and env.step_count == 10
 

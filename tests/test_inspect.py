@@ -27,10 +27,11 @@ from dwmp_data.sampler import read_dataset_episode
 from dwmp_data.spec import JOINT_GROUPS, PRIVILEGED, STATE, wire_signature
 from dwmp_models import inspect as mi
 from dwmp_models.checkpoint import load_checkpoint, load_world_model, save_checkpoint
+from dwmp_models.config import WorldModelConfig
 from dwmp_models.evaluate import EvalConfig
+from dwmp_models.factory import build_world_model
 from dwmp_models.imagination import episode_batch, imagine_episode
 from dwmp_models.pretrain import PretrainConfig, pretrain
-from dwmp_models.world_model import WorldModelConfig, build_world_model
 
 SMALL = dict(latent_dim=4, deter_dim=32, hidden=32, channels=(4, 8, 8, 8))
 RERUN = Path(sys.executable).with_name("rerun")
@@ -110,9 +111,22 @@ def verify(path: Path) -> None:
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-RAW_ENTITIES = {rre.DEPTH_TRUTH, rre.REWARD, rre.RETURN, rre.METADATA, rre.FLOOR, rre.TARGET_POINT, rre.TRAJECTORY,
-                rre.ROBOT, rre.CAMERA, rre.PINHOLE, rre.DEPTH_POINTS, "proprio/lin_vel_b", "proprio/target_h",
-                *(f"{root}/{g}" for root in ("proprio/joint_pos", "proprio/joint_vel", "action/joint_target") for g in JOINT_GROUPS)}  # fmt: skip
+RAW_ENTITIES = {
+    rre.DEPTH_TRUTH,
+    rre.REWARD,
+    rre.RETURN,
+    rre.METADATA,
+    rre.FLOOR,
+    rre.TARGET_POINT,
+    rre.TRAJECTORY,
+    rre.ROBOT,
+    rre.CAMERA,
+    rre.PINHOLE,
+    rre.DEPTH_POINTS,
+    "proprio/lin_vel_b",
+    "proprio/target_h",
+    *(f"{root}/{g}" for root in ("proprio/joint_pos", "proprio/joint_vel", "action/joint_target") for g in JOINT_GROUPS),
+}
 
 
 def test_raw_episode_recording(tiny_dataset, tmp_path):
@@ -122,7 +136,7 @@ def test_raw_episode_recording(tiny_dataset, tmp_path):
     assert f"rerun {out}" in text
     verify(out)
     ent = read_rrd(out)
-    assert RAW_ENTITIES <= set(ent), RAW_ENTITIES - set(ent)
+    assert set(ent) >= RAW_ENTITIES, RAW_ENTITIES - set(ent)
     assert not any(p.startswith(("depth/reconstruction", "prediction", "imagination_error")) for p in ent)
     ep = read_dataset_episode(tiny_dataset, EPISODE)
     T = len(ep)
@@ -153,16 +167,37 @@ def test_raw_episode_recording(tiny_dataset, tmp_path):
 
 def test_model_recording(tiny_dataset, runs, tmp_path):
     out = tmp_path / "model.rrd"
-    code, text = invoke("--dataset", tiny_dataset, "--episode", EPISODE, "--checkpoint", runs / "dwmp",
-                        "--context", CONTEXT, "--horizon", HORIZON, "--save", out)  # fmt: skip
+    code, text = invoke(
+        "--dataset",
+        tiny_dataset,
+        "--episode",
+        EPISODE,
+        "--checkpoint",
+        runs / "dwmp",
+        "--context",
+        CONTEXT,
+        "--horizon",
+        HORIZON,
+        "--save",
+        out,
+    )
     assert code == 0, text
     assert "open-loop depth MSE" in text
     verify(out)
     ent = read_rrd(out)
-    model = {mi.RECON, mi.OPENLOOP, mi.ROLLING, *(f"{mi.ERROR}/{m}" for m in mi.MODES), f"{mi.PRED}/error/joint_pos",
-             *(f"{mi.PRED}/error/{q}/{m}" for q in ("depth_mse", "prop_mse") for m in mi.MODES),
-             *(f"{mi.PRED}/{m}/joint_pos/{g}" for m in ("rolling", "openloop") for g in JOINT_GROUPS),
-             f"{mi.HORIZON}/depth/model", f"{mi.HORIZON}/depth/copy_last", f"{mi.HORIZON}/proprio/model", mi.MODEL_META}  # fmt: skip
+    model = {
+        mi.RECON,
+        mi.OPENLOOP,
+        mi.ROLLING,
+        *(f"{mi.ERROR}/{m}" for m in mi.MODES),
+        f"{mi.PRED}/error/joint_pos",
+        *(f"{mi.PRED}/error/{q}/{m}" for q in ("depth_mse", "prop_mse") for m in mi.MODES),
+        *(f"{mi.PRED}/{m}/joint_pos/{g}" for m in ("rolling", "openloop") for g in JOINT_GROUPS),
+        f"{mi.HORIZON}/depth/model",
+        f"{mi.HORIZON}/depth/copy_last",
+        f"{mi.HORIZON}/proprio/model",
+        mi.MODEL_META,
+    }
     assert RAW_ENTITIES | model <= set(ent), (RAW_ENTITIES | model) - set(ent)
     ep = read_dataset_episode(tiny_dataset, EPISODE)
     T, shape = len(ep), ep.depth_mm.shape[1:]
@@ -187,7 +222,11 @@ def test_model_recording(tiny_dataset, runs, tmp_path):
     # The error-vs-horizon bars are the model's k-step errors, one per k = 1..horizon.
     model, norm, _ = load_world_model(runs / "dwmp")
     im = imagine_episode(model, episode_batch(ep, norm), CONTEXT, HORIZON)
-    for path, want in (("depth/model", im.depth_mse_k), ("depth/copy_last", im.copy_last_mse_k), ("proprio/model", im.prop_mse_k)):
+    for path, want in (
+        ("depth/model", im.depth_mse_k),
+        ("depth/copy_last", im.copy_last_mse_k),
+        ("proprio/model", im.prop_mse_k),
+    ):
         bars = static_value(ent[f"{mi.HORIZON}/{path}"], "BarChart:values")[0]
         assert bars["shape"] == [HORIZON] and np.allclose(bars["buffer"], want, rtol=1e-4), path
 
@@ -220,7 +259,7 @@ def test_imagination_over_an_episode_is_open_loop(kind, tiny_dataset, runs):
     assert np.array_equal(im.recon_depth[:t0], im2.recon_depth[:t0])
     assert not np.array_equal(im.rolling_depth[~before], im2.rolling_depth[~before])  # later starts do see it
     # Perturbing the context does change the open-loop rollout.
-    ep.depth_mm[: CONTEXT] = 0
+    ep.depth_mm[:CONTEXT] = 0
     assert not np.array_equal(imagine_episode(model, episode_batch(ep, norm), CONTEXT, HORIZON).openloop_depth, im.openloop_depth)
 
 
@@ -254,8 +293,10 @@ def test_refusals_are_one_line_and_write_nothing(tiny_dataset, runs, tmp_path):
     # A checkpoint of another wire format: another depth size (the dataset is 64x64) ...
     ck = load_checkpoint(runs / "dwmp")
     cfg = WorldModelConfig(kind="dwmp", depth_shape=(32, 32), **SMALL)
-    save_checkpoint(tmp_path / "d32.pt", dict(ck, model_config=cfg.to_dict(), wire=wire_signature((32, 32)),
-                                              model=build_world_model(cfg).state_dict()))  # fmt: skip
+    save_checkpoint(
+        tmp_path / "d32.pt",
+        dict(ck, model_config=cfg.to_dict(), wire=wire_signature((32, 32)), model=build_world_model(cfg).state_dict()),
+    )
     text = _no_file(tmp_path, *ds, "--episode", 0, "--checkpoint", tmp_path / "d32.pt")[1]
     assert "wire format" in text and "(32, 32)" in text and "(64, 64)" in text
     # ... or other slot names.
@@ -268,7 +309,10 @@ def test_refusals_are_one_line_and_write_nothing(tiny_dataset, runs, tmp_path):
     del info["features"]["observation.privileged"]
     (broken / "meta" / "info.json").write_text(json.dumps(info))
     for extra in ((), ("--checkpoint", runs / "dwmp")):
-        assert "lacks the feature(s) ['observation.privileged']" in _no_file(tmp_path, "--dataset", broken, "--episode", 0, *extra)[1]
+        assert (
+            "lacks the feature(s) ['observation.privileged']"
+            in _no_file(tmp_path, "--dataset", broken, "--episode", 0, *extra)[1]
+        )
     assert "choose one of" in invoke(*ds, "--episode", 0, "--spawn", "--serve")[1]
     with socket.socket() as busy:
         busy.bind(("0.0.0.0", 0))
@@ -285,11 +329,26 @@ def _free_port() -> int:
 
 def test_serve_prints_the_web_viewer_address(tiny_dataset):
     web, grpc = _free_port(), _free_port()
-    cmd = [sys.executable, "-m", "cli.main", "inspect", "episode", "--dataset", str(tiny_dataset), "--episode", "0",
-           "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "cli.main",
+        "inspect",
+        "episode",
+        "--dataset",
+        str(tiny_dataset),
+        "--episode",
+        "0",
+        "--serve",
+        "--web-port",
+        str(web),
+        "--grpc-port",
+        str(grpc),
+    ]
     env = dict(os.environ, COLUMNS="300")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                            cwd=Path(__file__).parents[1])  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=Path(__file__).parents[1]
+    )
     try:
         deadline, seen = time.monotonic() + 120, ""
         while time.monotonic() < deadline and "serving" not in seen:

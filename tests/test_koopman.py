@@ -34,7 +34,7 @@ def trajectories(n: int, T: int, gen: torch.Generator) -> torch.Tensor:
 def trained():
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
-    model = KoopmanModel(KoopmanConfig(input_dim=2, latent_dim=3, hidden=64, pred_horizon=16))
+    model = KoopmanModel(KoopmanConfig(input_dim=2, latent_dim=3, hidden=64, layers=2, pred_horizon=16, w_pred=1.0, exp_clip=4.0))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, STEPS)
     for _ in range(STEPS):
@@ -76,4 +76,6 @@ def test_observation_function_layer_is_safe_and_shaped():
     y.sum().backward()
     assert torch.isfinite(x.grad).all()
     with pytest.raises(AssertionError, match="Koopman input"):
-        KoopmanModel(KoopmanConfig(input_dim=3, latent_dim=2)).encode(torch.zeros(4, 5))
+        KoopmanModel(
+            KoopmanConfig(input_dim=3, latent_dim=2, hidden=256, layers=2, pred_horizon=8, w_pred=1.0, exp_clip=4.0)
+        ).encode(torch.zeros(4, 5))

@@ -46,8 +46,10 @@ class Signals:
     target_switch_s: float = 1.5
 
     def q(self, s):
-        return geo.multiply(geo.from_axis_angle([0, 0, 1], self.yaw_rate * np.asarray(s)),
-                            np.broadcast_to(geo.from_axis_angle([0, 1, 0], self.tilt), np.shape(s) + (4,)))  # fmt: skip
+        return geo.multiply(
+            geo.from_axis_angle([0, 0, 1], self.yaw_rate * np.asarray(s)),
+            np.broadcast_to(geo.from_axis_angle([0, 1, 0], self.tilt), np.shape(s) + (4,)),
+        )
 
     def joints(self, s):
         return self.amp * np.sin(2 * np.pi * self.freq * np.asarray(s)[..., None] + self.phase)
@@ -116,7 +118,7 @@ def write_log(path: Path, spec: LogSpec = LogSpec(), sig: Signals = Signals()) -
         events[ia], events[ib] = b, a
     depth_idx = {t: i for i, t in enumerate(range(T0 + STARTS["depth"], T0 + int(spec.seconds * 1e9), PERIODS["depth"]))}
     with Ros2LogWriter(path, chunk_size=64 * 1024) as w:  # small chunks: a cut file keeps most of its data
-        for t, kind, i in events:
+        for t, kind, _i in events:
             s = (t - T0) / 1e9
             if kind == "joints":
                 vel = sig.joint_vel(s) if spec.joint_velocity else ()
@@ -179,7 +181,9 @@ def test_resampled_values_match_the_signals_the_log_was_written_from(base_log):
     # target: held, turned into the base heading frame
     rel = sig.target(s) - sig.pos(s)
     yaw = sig.yaw_rate * s
-    want_h = np.stack([np.cos(yaw) * rel[:, 0] + np.sin(yaw) * rel[:, 1], -np.sin(yaw) * rel[:, 0] + np.cos(yaw) * rel[:, 1], rel[:, 2]], 1)
+    want_h = np.stack(
+        [np.cos(yaw) * rel[:, 0] + np.sin(yaw) * rel[:, 1], -np.sin(yaw) * rel[:, 0] + np.cos(yaw) * rel[:, 1], rel[:, 2]], 1
+    )
     np.testing.assert_allclose(TARGET.get(ep.target, "target_h"), want_h, atol=1e-5)
     np.testing.assert_allclose(PRIVILEGED.get(ep.privileged, "target_w"), sig.target(s), atol=1e-6)
     # depth: the latest camera frame at or before each tick, resized 48x80 -> 64x64
@@ -277,9 +281,14 @@ def test_joint_names_of_the_log_are_mapped(tmp_path, base_log):
 
 def test_map_file_errors_are_readable(tmp_path):
     bad = tmp_path / "bad.yaml"
-    for text, msg in [("topicz: {}", "unknown key"), ("topics: {lidar: /x}", "unknown role"), ("clock: gps", "clock must be"),
-                      ("joints: {knee: k}", "unknown dataset joint"), ("topics: [", "not valid YAML"),
-                      ("topics: {imu: null, odometry: null}", "imu or an odometry")]:  # fmt: skip
+    for text, msg in [
+        ("topicz: {}", "unknown key"),
+        ("topics: {lidar: /x}", "unknown role"),
+        ("clock: gps", "clock must be"),
+        ("joints: {knee: k}", "unknown dataset joint"),
+        ("topics: [", "not valid YAML"),
+        ("topics: {imu: null, odometry: null}", "imu or an odometry"),
+    ]:
         bad.write_text(text)
         with pytest.raises(ValueError, match=msg):
             load_map(bad)
@@ -332,8 +341,14 @@ def test_bad_logs_are_one_clear_error_and_write_nothing(case, tmp_path, base_log
     if case == "missing_topic":
         mp = tmp_path / "m.yaml"
         mp.write_text("topics: {depth: /camera/depth}\n")
-        args, want = ["--map", mp], ["missing topic(s) depth (/camera/depth)", "/joint_states (sensor_msgs/msg/JointState)",
-                                     f"{DEPTH_TOPIC} (sensor_msgs/msg/Image)"]  # fmt: skip
+        args, want = (
+            ["--map", mp],
+            [
+                "missing topic(s) depth (/camera/depth)",
+                "/joint_states (sensor_msgs/msg/JointState)",
+                f"{DEPTH_TOPIC} (sensor_msgs/msg/Image)",
+            ],
+        )
     elif case == "bad_encoding":
         log = tmp_path / "rgb.mcap"
         write_log(log, LogSpec(depth_encoding="rgb8", seconds=1.0))
@@ -419,7 +434,9 @@ def test_cli_import_writes_a_valid_dataset_and_refuses_to_overwrite(base_log, tm
 
 
 # ------------------------------------------------------------------ export, round trip, Rerun
-EXPORT_MAP = "topics: {joint_states: /joint_states, command: /joint_targets, odometry: /odom, depth: /depth, target: /target, imu: null}\n"
+EXPORT_MAP = (
+    "topics: {joint_states: /joint_states, command: /joint_targets, odometry: /odom, depth: /depth, target: /target, imu: null}\n"
+)
 
 
 @pytest.fixture(scope="module")
@@ -452,9 +469,16 @@ def test_export_holds_the_dataset_episode_in_foxglove_schemas(exported):
     msgs = _read_back(res.path)
     T = len(ep)
     schemas = {t: v[0][0] for t, v in msgs.items() if not t.startswith("__")}
-    assert schemas == {"/joint_states": "foxglove.JointStates", "/joint_targets": "foxglove.JointStates",
-                       "/tf": "foxglove.FrameTransforms", "/odom": "foxglove.Odometry", "/depth": "foxglove.RawImage",
-                       "/target": "foxglove.Point3InFrame", "/scene": "foxglove.SceneUpdate", "/step": "dwmp.Step"}  # fmt: skip
+    assert schemas == {
+        "/joint_states": "foxglove.JointStates",
+        "/joint_targets": "foxglove.JointStates",
+        "/tf": "foxglove.FrameTransforms",
+        "/odom": "foxglove.Odometry",
+        "/depth": "foxglove.RawImage",
+        "/target": "foxglove.Point3InFrame",
+        "/scene": "foxglove.SceneUpdate",
+        "/step": "dwmp.Step",
+    }
     for topic in ("/joint_states", "/joint_targets", "/tf", "/odom", "/step"):
         assert len(msgs[topic]) == T
         assert [m[1] for m in msgs[topic]] == [t * GRID for t in range(T)]  # a simulated episode starts at 0
@@ -466,7 +490,9 @@ def test_export_holds_the_dataset_episode_in_foxglove_schemas(exported):
     np.testing.assert_array_equal([j.position for j in msgs["/joint_targets"][t][2].joints], ep.action[t])
     tf = msgs["/tf"][t][2].transforms[0]
     assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "pelvis")
-    np.testing.assert_array_equal([tf.translation.x, tf.translation.y, tf.translation.z], PRIVILEGED.get(ep.privileged[t], "base_pos_w"))
+    np.testing.assert_array_equal(
+        [tf.translation.x, tf.translation.y, tf.translation.z], PRIVILEGED.get(ep.privileged[t], "base_pos_w")
+    )
     # depth: one image per change of the held camera frame, 16UC1 millimetres
     changes = [0] + [i for i in range(1, T) if not np.array_equal(ep.depth_mm[i], ep.depth_mm[i - 1])]
     assert [m[1] // GRID for m in msgs["/depth"]] == changes and len(changes) < T
@@ -516,8 +542,9 @@ def test_export_command_refuses_to_overwrite_and_writes_with_force(tiny_dataset,
 
     out = tmp_path / "ep0.mcap"
     out.write_bytes(b"keep me")
-    r = subprocess.run([*CLI, "export-mcap", "--dataset", str(tiny_dataset), "--episode", "0", "--out", str(out)],
-                       capture_output=True, text=True)  # fmt: skip
+    r = subprocess.run(
+        [*CLI, "export-mcap", "--dataset", str(tiny_dataset), "--episode", "0", "--out", str(out)], capture_output=True, text=True
+    )
     assert r.returncode == 2 and "--force" in r.stderr and "Traceback" not in r.stderr and out.read_bytes() == b"keep me"
     monkeypatch.setattr(sampler, "cache_root", lambda: tmp_path / "frames")  # keep the frame cache in tmp
     code, text = invoke("export-mcap", "--dataset", tiny_dataset, "--episode", "99", "--out", tmp_path / "x.mcap")
@@ -535,7 +562,9 @@ def test_rerun_reads_the_export(exported):
     assert info.returncode == 0, info.stderr
     assert f"Messages                 {sum(res.messages.values())}" in info.stdout
     rrd = work / "ep1.rrd"
-    conv = subprocess.run([str(rerun), "mcap", "convert", str(res.path), "-o", str(rrd)], capture_output=True, text=True, timeout=120)
+    conv = subprocess.run(
+        [str(rerun), "mcap", "convert", str(res.path), "-o", str(rrd)], capture_output=True, text=True, timeout=120
+    )
     assert conv.returncode == 0, conv.stderr
     printed = subprocess.run([str(rerun), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120)
     assert printed.returncode == 0, printed.stderr

@@ -17,8 +17,9 @@ def store(tiny_dataset, tmp_path_factory):
 def test_windows_equal_stock_delta_timestamps(store, tiny_dataset):
     T = 16
     sampler = WindowSampler(store, T, keys=KEYS, part="all")
-    stock = _lerobot()("local/tiny", root=tiny_dataset, video_backend="pyav",
-                       delta_timestamps={k: [i / 50 for i in range(T)] for k in KEYS})  # fmt: skip
+    stock = _lerobot()(
+        "local/tiny", root=tiny_dataset, video_backend="pyav", delta_timestamps={k: [i / 50 for i in range(T)] for k in KEYS}
+    )
     eps = store.episodes
     probes = {0, 3, eps[0]["to"] - 1, eps[0]["to"] - 5, eps[1]["from"], eps[-1]["to"] - 1, eps[-1]["to"] - T}
     for i in sorted(probes):
@@ -52,7 +53,7 @@ def test_filters_splits_and_full_windows(store):
     assert not full.sample(200)["is_pad"].any()
     train = WindowSampler(store, 8, part="train", val_fraction=0.5)
     val = WindowSampler(store, 8, part="val", val_fraction=0.5)
-    ids = lambda s: {r["episode_index"] for r in s.episodes}  # noqa: E731
+    ids = lambda s: {r["episode_index"] for r in s.episodes}
     assert ids(train).isdisjoint(ids(val)) and ids(train) | ids(val) == ids(WindowSampler(store, 8, part="all"))
     with pytest.raises(DatasetError, match="no train windows"):
         WindowSampler(store, 8, filter=WindowFilter(families=("bar",)))

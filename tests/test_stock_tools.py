@@ -20,10 +20,27 @@ def test_metadata_survives_delete_split_and_merge(tiny_dataset, tmp_path):
 
     src = _meta(tiny_dataset)
     env = dict(os.environ, HF_HUB_OFFLINE="1")
-    r = subprocess.run([str(BIN / "lerobot-edit-dataset"), "--repo_id", "local/tiny", "--root", str(tiny_dataset),
-                        "--new_repo_id", "local/deleted", "--new_root", str(tmp_path / "deleted"),
-                        "--operation.type", "delete_episodes", "--operation.episode_indices", "[1]"],
-                       capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    r = subprocess.run(
+        [
+            str(BIN / "lerobot-edit-dataset"),
+            "--repo_id",
+            "local/tiny",
+            "--root",
+            str(tiny_dataset),
+            "--new_repo_id",
+            "local/deleted",
+            "--new_root",
+            str(tmp_path / "deleted"),
+            "--operation.type",
+            "delete_episodes",
+            "--operation.episode_indices",
+            "[1]",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert _meta(tmp_path / "deleted") == [src[0], *src[2:]]
     assert validate(tmp_path / "deleted") == []
@@ -31,16 +48,35 @@ def test_metadata_survives_delete_split_and_merge(tiny_dataset, tmp_path):
     LR = _lerobot()
     parts = split_dataset(LR("local/tiny", root=tiny_dataset), {"a": [0, 1], "b": [2, 3]}, output_dir=tmp_path / "split")
     assert _meta(parts["a"].root) == src[:2] and _meta(parts["b"].root) == src[2:]
-    merged = merge_datasets([LR("local/deleted", root=tmp_path / "deleted"), parts["b"]], "local/merged",
-                            output_dir=tmp_path / "merged")  # fmt: skip
+    merged = merge_datasets(
+        [LR("local/deleted", root=tmp_path / "deleted"), parts["b"]], "local/merged", output_dir=tmp_path / "merged"
+    )
     assert _meta(merged.root) == [src[0], *src[2:], *src[2:]]
 
 
 def test_lerobot_dataset_viz_saves_a_recording(tiny_dataset, tmp_path):
     env = dict(os.environ, HF_HUB_OFFLINE="1")
-    r = subprocess.run([str(BIN / "lerobot-dataset-viz"), "--repo-id", "local/tiny", "--root", str(tiny_dataset),
-                        "--episode-index", "0", "--save", "1", "--output-dir", str(tmp_path), "--num-workers", "0"],
-                       capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    r = subprocess.run(
+        [
+            str(BIN / "lerobot-dataset-viz"),
+            "--repo-id",
+            "local/tiny",
+            "--root",
+            str(tiny_dataset),
+            "--episode-index",
+            "0",
+            "--save",
+            "1",
+            "--output-dir",
+            str(tmp_path),
+            "--num-workers",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     rrd = list(tmp_path.glob("*.rrd"))
     assert len(rrd) == 1

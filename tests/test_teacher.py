@@ -27,9 +27,7 @@ def _run(teacher, family, seed=0, cfg=FAST, split="seen"):
     return res, set(modes)
 
 
-@pytest.mark.parametrize(
-    "family,mode,clean", [("ceil", "crouch", True), ("narrow", "sideways", True), ("bar", "bar", False)]
-)
+@pytest.mark.parametrize("family,mode,clean", [("ceil", "crouch", True), ("narrow", "sideways", True), ("bar", "bar", False)])
 def test_teacher_crosses_each_family_in_its_mode(teacher, family, mode, clean):
     res, modes = _run(teacher, family)
     assert res.outcome == "success", res

@@ -23,7 +23,7 @@ def _fixed_state(rng):
 
 
 def test_observation_matches_the_documented_layout(walker):
-    """Re-derive the 100-float input from DESIGN.md §3's table, index by index."""
+    """Re-derive the 100-float input from the table in docs/g1_facts.md §2.2, index by index."""
     rng = np.random.default_rng(0)
     state, p = _fixed_state(rng)
     walker.reset()
@@ -32,7 +32,7 @@ def test_observation_matches_the_documented_layout(walker):
     walker.phase = np.array([0.3, -2.0])
     cmd = np.array([0.4, -0.2, 0.3])
     obs = walker.observation(state, cmd)
-    f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    f32 = lambda x: np.asarray(x, np.float32)
     expected = np.zeros(100, np.float32)
     expected[0:29] = np.clip(walker.raw_action, -100, 100)
     expected[29:32] = f32(p["ang_vel_b"]) * 0.25

@@ -14,12 +14,14 @@ import torch
 
 from dwmp_data.sampler import FrameStore, WindowSampler
 from dwmp_models.batch import PROP_DIM, WINDOW_KEYS, Batch, Normalizer
-from dwmp_models.evaluate import EvalConfig
 from dwmp_models.checkpoint import CheckpointError, load_checkpoint, load_world_model, save_checkpoint
+from dwmp_models.config import MODEL_KINDS, WorldModelConfig
+from dwmp_models.evaluate import EvalConfig
+from dwmp_models.factory import build_world_model
 from dwmp_models.pretrain import PretrainConfig, pretrain
-from dwmp_models.world_model import MODEL_KINDS, WorldModelConfig, build_world_model
 
 SMALL = dict(latent_dim=4, deter_dim=32, hidden=32, channels=(4, 8, 8, 8))
+SMALL_ARGS = ("--latent-dim", 4, "--deter-dim", 32, "--hidden", 32, "--channels", "4,8,8,8")  # SMALL as options
 TRAIN = dict(batch=4, seq_len=12, val_every=3, ckpt_every=3, log_every=1, val_fraction=0.5)
 EVAL = EvalConfig(context=4, horizon=8, windows=4, val_fraction=0.5)
 
@@ -40,7 +42,7 @@ def test_normalizer_standardises_real_proprioception(windows):
     b = Batch.from_windows(s.sample(64), norm)
     assert b.prop.shape == (64, 12, PROP_DIM) and b.depth.shape == (64, 12, 64, 64)
     assert abs(float(b.prop.mean())) < 0.3 and 0.3 < float(b.prop.std()) < 1.5
-    assert 0.0 <= float(b.depth.min()) and float(b.depth.max()) <= 1.0
+    assert float(b.depth.min()) >= 0.0 and float(b.depth.max()) <= 1.0
 
 
 @pytest.mark.parametrize("kind", MODEL_KINDS)
@@ -145,14 +147,12 @@ def test_checkpoint_round_trip_and_refusals(tiny_dataset, tmp_path):
 
 
 def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], capture_output=True, text=True,
-                          timeout=600, **kw)  # fmt: skip
+    return subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], capture_output=True, text=True, timeout=600, **kw)
 
 
 def test_pretrain_and_eval_wm_commands(tiny_dataset, tmp_path):
     out = tmp_path / "run"
-    small = ["--latent-dim", 4, "--deter-dim", 32, "--hidden", 32, "--channels", "4,8,8,8", "--batch", 4, "--seq-len", 12,
-             "--val-windows", 4]
+    small = [*SMALL_ARGS, "--batch", 4, "--seq-len", 12, "--val-windows", 4]
     r = _cli("pretrain", "--dataset", tiny_dataset, "--out", out, "--model", "dreamer", "--steps", 2, *small)
     assert r.returncode == 0, r.stderr[-2000:]
     r = _cli("eval-wm", "--checkpoint", out, "--dataset", tiny_dataset, "--windows", 4, "--json", tmp_path / "m.json")
@@ -170,9 +170,37 @@ def test_pretrain_and_eval_wm_commands(tiny_dataset, tmp_path):
 def test_ddp_under_torchrun_with_two_cpu_processes(tiny_dataset, tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "cli.main",
-           "pretrain", "--dataset", str(tiny_dataset), "--out", str(out), "--steps", "3", "--latent-dim", "4",
-           "--deter-dim", "32", "--hidden", "32", "--channels", "4,8,8,8", "--batch", "2", "--seq-len", "8", "--val-windows", "2"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        "-m",
+        "cli.main",
+        "pretrain",
+        "--dataset",
+        str(tiny_dataset),
+        "--out",
+        str(out),
+        "--steps",
+        "3",
+        "--latent-dim",
+        "4",
+        "--deter-dim",
+        "32",
+        "--hidden",
+        "32",
+        "--channels",
+        "4,8,8,8",
+        "--batch",
+        "2",
+        "--seq-len",
+        "8",
+        "--val-windows",
+        "2",
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, cwd=Path(__file__).parents[1])
     assert r.returncode == 0, r.stderr[-3000:]
     ck = load_checkpoint(out)
@@ -204,11 +232,20 @@ def test_ctrl_c_checkpoints_at_a_step_boundary_and_resume_finishes(tiny_dataset,
     import time
 
     out = tmp_path / "run"
-    args = ["pretrain", "--dataset", tiny_dataset, "--out", out, "--steps", 400, "--latent-dim", 4, "--deter-dim", 32,
-            "--hidden", 32, "--channels", "4,8,8,8", "--batch", 2, "--seq-len", 8, "--log-every", 1,
-            "--ckpt-every", 5, "--val-every", 1000, "--val-windows", 2]  # fmt: skip
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    args = [
+        "pretrain",
+        "--dataset",
+        tiny_dataset,
+        "--out",
+        out,
+        "--steps",
+        400,
+        *SMALL_ARGS,
+        *("--batch", 2, "--seq-len", 8, "--log-every", 1, "--ckpt-every", 5, "--val-every", 1000, "--val-windows", 2),
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli.main", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     t0 = time.time()
     while not (out / "metrics.csv").exists() or len((out / "metrics.csv").read_text().splitlines()) < 12:
         assert proc.poll() is None and time.time() - t0 < 300, proc.communicate()[1][-2000:]

@@ -56,6 +56,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap_protobuf.writer import Writer
 
 from dwmp_data.episodes import EpisodeData, EpisodeMeta
+from dwmp_data.errors import ExistsError, UsageError
 from dwmp_data.sampler import read_dataset_episode  # noqa: F401  (re-exported: export-mcap reads through it)
 from dwmp_data.sim.scenes import primitive_quat, primitives_from_privileged
 from dwmp_data.spec import CONTROL_HZ, JOINT_NAMES, PRIVILEGED, STATE
@@ -86,8 +87,9 @@ def _stamp(t_ns: int) -> Timestamp:
 def _joints(ts: Timestamp, pos, vel=None) -> JointStates:
     if vel is None:
         return JointStates(timestamp=ts, joints=[JointState(name=n, position=float(p)) for n, p in zip(JOINT_NAMES, pos)])
-    return JointStates(timestamp=ts, joints=[JointState(name=n, position=float(p), velocity=float(v))
-                                             for n, p, v in zip(JOINT_NAMES, pos, vel)])  # fmt: skip
+    return JointStates(
+        timestamp=ts, joints=[JointState(name=n, position=float(p), velocity=float(v)) for n, p, v in zip(JOINT_NAMES, pos, vel)]
+    )
 
 
 def _rgba(c) -> Color:
@@ -104,12 +106,21 @@ def step_message_class():
         desc = pool.FindMessageTypeByName("dwmp.Step")
     except KeyError:
         F = descriptor_pb2.FieldDescriptorProto
-        fdp = descriptor_pb2.FileDescriptorProto(name="dwmp/step.proto", package="dwmp", syntax="proto3",
-                                                 dependency=["google/protobuf/timestamp.proto"])  # fmt: skip
+        fdp = descriptor_pb2.FileDescriptorProto(
+            name="dwmp/step.proto", package="dwmp", syntax="proto3", dependency=["google/protobuf/timestamp.proto"]
+        )
         msg = fdp.message_type.add(name="Step")
-        for number, (name, typ) in enumerate([("timestamp", F.TYPE_MESSAGE), ("frame_index", F.TYPE_UINT32),
-                                              ("reward", F.TYPE_DOUBLE), ("episode_return", F.TYPE_DOUBLE),
-                                              ("done", F.TYPE_BOOL), ("success", F.TYPE_BOOL)], start=1):  # fmt: skip
+        for number, (name, typ) in enumerate(
+            [
+                ("timestamp", F.TYPE_MESSAGE),
+                ("frame_index", F.TYPE_UINT32),
+                ("reward", F.TYPE_DOUBLE),
+                ("episode_return", F.TYPE_DOUBLE),
+                ("done", F.TYPE_BOOL),
+                ("success", F.TYPE_BOOL),
+            ],
+            start=1,
+        ):
             f = msg.field.add(name=name, number=number, type=typ, label=F.LABEL_OPTIONAL)
             if typ == F.TYPE_MESSAGE:
                 f.type_name = ".google.protobuf.Timestamp"
@@ -132,15 +143,16 @@ class ExportSummary:
     bytes: int
 
 
-def export_episode(ep: EpisodeData, out: Path | str, force: bool = False, start_ns: int | None = None,
-                   source: str = "") -> ExportSummary:  # fmt: skip
+def export_episode(
+    ep: EpisodeData, out: Path | str, force: bool = False, start_ns: int | None = None, source: str = ""
+) -> ExportSummary:
     """Write ``ep`` as an MCAP file; refuses an existing ``out`` unless ``force``. Written to a
     temporary name first, so a failed export leaves no half file."""
     out = Path(out)
     if out.is_dir():
-        raise ValueError(f"--out {out} is a directory; give a file name such as ep.mcap")
+        raise UsageError(f"--out {out} is a directory; give a file name such as ep.mcap")
     if out.exists() and not force:
-        raise FileExistsError(f"{out} already exists; pass --force to overwrite it")
+        raise ExistsError(f"{out} already exists; pass --force to overwrite it")
     T = len(ep)
     t0 = default_start_ns(ep.meta) if start_ns is None else int(start_ns)
     Step = step_message_class()
@@ -169,20 +181,70 @@ def export_episode(ep: EpisodeData, out: Path | str, force: bool = False, start_
                 ts = _stamp(t_ns)
                 put("/joint_states", _joints(ts, q_pos[t], q_vel[t]), t_ns)
                 put("/joint_targets", _joints(ts, ep.action[t]), t_ns)
-                put("/tf", FrameTransforms(transforms=[FrameTransform(timestamp=ts, parent_frame_id=WORLD, child_frame_id=BASE,
-                                                                      translation=_vec(base_p[t]), rotation=_quat(base_q[t]))]),
-                    t_ns)  # fmt: skip
-                put("/odom", Odometry(timestamp=ts, frame_id=WORLD, body_frame_id=BASE, pose=_pose(base_p[t], base_q[t]),
-                                      linear_velocity=_vec(lin[t]), angular_velocity=_vec(ang[t])), t_ns)  # fmt: skip
+                put(
+                    "/tf",
+                    FrameTransforms(
+                        transforms=[
+                            FrameTransform(
+                                timestamp=ts,
+                                parent_frame_id=WORLD,
+                                child_frame_id=BASE,
+                                translation=_vec(base_p[t]),
+                                rotation=_quat(base_q[t]),
+                            )
+                        ]
+                    ),
+                    t_ns,
+                )
+                put(
+                    "/odom",
+                    Odometry(
+                        timestamp=ts,
+                        frame_id=WORLD,
+                        body_frame_id=BASE,
+                        pose=_pose(base_p[t], base_q[t]),
+                        linear_velocity=_vec(lin[t]),
+                        angular_velocity=_vec(ang[t]),
+                    ),
+                    t_ns,
+                )
                 if t == 0 or not np.array_equal(ep.depth_mm[t], ep.depth_mm[t - 1]):
                     d = np.ascontiguousarray(ep.depth_mm[t], dtype="<u2")
-                    put("/depth", RawImage(timestamp=ts, frame_id=CAMERA, width=d.shape[1], height=d.shape[0],
-                                           encoding="16UC1", step=d.strides[0], data=d.tobytes()), t_ns)  # fmt: skip
+                    put(
+                        "/depth",
+                        RawImage(
+                            timestamp=ts,
+                            frame_id=CAMERA,
+                            width=d.shape[1],
+                            height=d.shape[0],
+                            encoding="16UC1",
+                            step=d.strides[0],
+                            data=d.tobytes(),
+                        ),
+                        t_ns,
+                    )
                 if t == 0 or not np.array_equal(target_w[t], target_w[t - 1]):
-                    put("/target", Point3InFrame(timestamp=ts, frame_id=WORLD, point=Point3(x=float(target_w[t, 0]),
-                                                 y=float(target_w[t, 1]), z=float(target_w[t, 2]))), t_ns)  # fmt: skip
-                put("/step", Step(timestamp=ts, frame_index=t, reward=float(ep.reward[t]), episode_return=float(ret[t]),
-                                  done=bool(ep.done[t]), success=bool(ep.success[t])), t_ns)  # fmt: skip
+                    put(
+                        "/target",
+                        Point3InFrame(
+                            timestamp=ts,
+                            frame_id=WORLD,
+                            point=Point3(x=float(target_w[t, 0]), y=float(target_w[t, 1]), z=float(target_w[t, 2])),
+                        ),
+                        t_ns,
+                    )
+                put(
+                    "/step",
+                    Step(
+                        timestamp=ts,
+                        frame_index=t,
+                        reward=float(ep.reward[t]),
+                        episode_return=float(ret[t]),
+                        done=bool(ep.done[t]),
+                        success=bool(ep.success[t]),
+                    ),
+                    t_ns,
+                )
             w.finish()
         tmp.replace(out)
     finally:
@@ -200,12 +262,16 @@ def scene_entities(ep: EpisodeData, ts: Timestamp) -> list[SceneEntity]:
         if p["kind"] == "box":
             ent.cubes.append(CubePrimitive(pose=pose, size=_vec(2 * np.asarray(half)), color=color))
         else:  # cylinder: radius sx, half length sy along the obstacle's y
-            ent.cylinders.append(CylinderPrimitive(pose=pose, size=_vec([2 * half[0], 2 * half[0], 2 * half[1]]),
-                                                   bottom_scale=1.0, top_scale=1.0, color=color))  # fmt: skip
+            ent.cylinders.append(
+                CylinderPrimitive(
+                    pose=pose, size=_vec([2 * half[0], 2 * half[0], 2 * half[1]]), bottom_scale=1.0, top_scale=1.0, color=color
+                )
+            )
         entities.append(ent)
     tw = PRIVILEGED.get(ep.privileged[0], "target_w").astype(np.float64)
     tgt = SceneEntity(timestamp=ts, frame_id=WORLD, id="target")
-    tgt.spheres.append(SpherePrimitive(pose=_pose(tw, [1.0, 0.0, 0.0, 0.0]), size=_vec([TARGET_DIAMETER] * 3),
-                                       color=_rgba(TARGET_RGBA)))
+    tgt.spheres.append(
+        SpherePrimitive(pose=_pose(tw, [1.0, 0.0, 0.0, 0.0]), size=_vec([TARGET_DIAMETER] * 3), color=_rgba(TARGET_RGBA))
+    )
     entities.append(tgt)
     return entities

@@ -23,7 +23,7 @@ from collections.abc import Callable
 import numpy as np
 from mcap.records import Channel, Schema
 
-from dwmp_data.lerobot_io import DatasetError
+from dwmp_data.errors import DatasetError
 from dwmp_data.mcap_io.topic_map import TopicMap, schema_key
 from dwmp_data.spec import DEPTH_FAR, DEPTH_SHAPE, NUM_JOINTS
 
@@ -70,10 +70,12 @@ class JointIndexer:
             missing = [n for n in self.joints if n not in where]
             if missing:
                 extra = [n for n in key if n not in set(self.joints)]
-                raise DatasetError(f"joint names on {self.topic} do not match the map: {len(missing)} missing "
-                                   f"({', '.join(missing[:6])}{', ...' if len(missing) > 6 else ''}); the log names "
-                                   f"{', '.join(extra[:6]) or 'no others'}{', ...' if len(extra) > 6 else ''}. "
-                                   "Give the log's names under `joints:` in --map")  # fmt: skip
+                raise DatasetError(
+                    f"joint names on {self.topic} do not match the map: {len(missing)} missing "
+                    f"({', '.join(missing[:6])}{', ...' if len(missing) > 6 else ''}); the log names "
+                    f"{', '.join(extra[:6]) or 'no others'}{', ...' if len(extra) > 6 else ''}. "
+                    "Give the log's names under `joints:` in --map"
+                )
             idx = self._cache[key] = np.array([where[n] for n in self.joints])
         return idx
 
@@ -125,12 +127,28 @@ def _wxyz(q) -> list[float]:
 #: ROS 2 types with a fast path: decoded message -> (context, float64 runs in CDR order).
 RUNS: dict[str, Callable] = {
     "sensor_msgs/JointState": lambda m: (tuple(m.name), [m.position, m.velocity]),
-    "sensor_msgs/Imu": lambda m: (None, [_xyzw(m.orientation) + list(m.orientation_covariance) + _xyz(m.angular_velocity)
-                                         + list(m.angular_velocity_covariance) + _xyz(m.linear_acceleration)
-                                         + list(m.linear_acceleration_covariance)]),  # fmt: skip
-    "nav_msgs/Odometry": lambda m: (None, [_xyz(m.pose.pose.position) + _xyzw(m.pose.pose.orientation)
-                                           + list(m.pose.covariance) + _xyz(m.twist.twist.linear)
-                                           + _xyz(m.twist.twist.angular) + list(m.twist.covariance)]),  # fmt: skip
+    "sensor_msgs/Imu": lambda m: (
+        None,
+        [
+            _xyzw(m.orientation)
+            + list(m.orientation_covariance)
+            + _xyz(m.angular_velocity)
+            + list(m.angular_velocity_covariance)
+            + _xyz(m.linear_acceleration)
+            + list(m.linear_acceleration_covariance)
+        ],
+    ),
+    "nav_msgs/Odometry": lambda m: (
+        None,
+        [
+            _xyz(m.pose.pose.position)
+            + _xyzw(m.pose.pose.orientation)
+            + list(m.pose.covariance)
+            + _xyz(m.twist.twist.linear)
+            + _xyz(m.twist.twist.angular)
+            + list(m.twist.covariance)
+        ],
+    ),
 }
 
 
@@ -153,15 +171,21 @@ def role_values(role: str, key: str, topic: str, tm: TopicMap) -> tuple[Callable
     if key == "sensor_msgs/JointState":
         return (lambda names, runs: cut(ix.values(names, runs[0], runs[1]))), None
     if key == "foxglove.JointStates":
-        return None, lambda m: cut(ix.values([j.name for j in m.joints], [j.position for j in m.joints],
-                                             [j.velocity if j.HasField("velocity") else math.nan for j in m.joints]))  # fmt: skip
+        return None, lambda m: cut(
+            ix.values(
+                [j.name for j in m.joints],
+                [j.position for j in m.joints],
+                [j.velocity if j.HasField("velocity") else math.nan for j in m.joints],
+            )
+        )
     if key == "sensor_msgs/Imu":
         return (lambda _, runs: _imu(runs[0])), None
     if key == "nav_msgs/Odometry":
         return (lambda _, runs: _odom(runs[0])), None
     if key == "foxglove.Odometry":
-        return None, lambda m: np.array(_xyz(m.pose.position) + _wxyz(m.pose.orientation) + _xyz(m.linear_velocity)
-                                        + _xyz(m.angular_velocity))  # fmt: skip
+        return None, lambda m: np.array(
+            _xyz(m.pose.position) + _wxyz(m.pose.orientation) + _xyz(m.linear_velocity) + _xyz(m.angular_velocity)
+        )
     if key == "sensor_msgs/Image":
         return None, lambda m: depth_image_mm(m.height, m.width, m.encoding, bool(m.is_bigendian), m.step, m.data, topic)
     if key == "foxglove.RawImage":
@@ -194,7 +218,7 @@ class CdrLayout:
         self.guards = [(a, b, data[a:b]) for a, b in guards if b > a]
 
     @classmethod
-    def learn(cls, data: bytes, runs: list) -> "CdrLayout | None":
+    def learn(cls, data: bytes, runs: list) -> CdrLayout | None:
         try:
             layout = cls(data, runs)
         except ValueError:
@@ -274,7 +298,7 @@ def _decoder(ch: Channel, schema: Schema) -> Callable[[bytes], object]:
     factory = Ros2Decoders() if ch.message_encoding == "cdr" else ProtobufDecoders()
     try:
         raw = factory.decoder_for(ch.message_encoding, schema)
-    except Exception as e:  # noqa: BLE001 - a schema the library cannot parse is the log's problem
+    except Exception as e:
         raise DatasetError(f"{ch.topic}: cannot parse its {schema.encoding} schema {schema.name!r} ({e})") from None
     if raw is None:
         raise DatasetError(f"{ch.topic}: no decoder for {ch.message_encoding} / {schema.encoding}")
@@ -282,7 +306,7 @@ def _decoder(ch: Channel, schema: Schema) -> Callable[[bytes], object]:
     def decode(data: bytes):
         try:
             return raw(data)
-        except Exception as e:  # noqa: BLE001 - bytes that do not decode are the log's problem
+        except Exception as e:
             raise DatasetError(f"{ch.topic}: a message does not decode as {schema.name} ({type(e).__name__}: {e})") from None
 
     return decode

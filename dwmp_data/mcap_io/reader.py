@@ -21,11 +21,22 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Schema
 from mcap.stream_reader import StreamReader
 
-from dwmp_data.lerobot_io import DatasetError
+from dwmp_data.errors import DatasetError, MissingError
 
 #: What the mcap library raises on damaged bytes (short reads, bad lengths, CRCs, codecs).
-READ_ERRORS = (McapError, struct.error, EOFError, ValueError, zstandard.ZstdError, RuntimeError, KeyError,
-               IndexError, UnicodeDecodeError, OverflowError, MemoryError)  # fmt: skip
+READ_ERRORS = (
+    McapError,
+    struct.error,
+    EOFError,
+    ValueError,
+    zstandard.ZstdError,
+    RuntimeError,
+    KeyError,
+    IndexError,
+    UnicodeDecodeError,
+    OverflowError,
+    MemoryError,
+)
 PROGRESS_EVERY = 4096  # records between progress callbacks
 
 
@@ -48,7 +59,7 @@ class McapSource:
     def __init__(self, path: Path | str, allow_partial: bool = False):
         self.path = Path(path)
         if not self.path.is_file():
-            raise FileNotFoundError(f"{self.path} does not exist")
+            raise MissingError(f"{self.path} does not exist")
         self.size = self.path.stat().st_size
         self.allow_partial = allow_partial
         self.channels: dict[int, Channel] = {}
@@ -62,8 +73,10 @@ class McapSource:
                 raise DatasetError(f"{self.path} is not an MCAP file ({e})") from None
             except READ_ERRORS as e:
                 if not allow_partial:
-                    raise DatasetError(f"{self.path} is truncated or corrupt: no intact footer/summary ({_describe(e)}); "
-                                       "pass --allow-partial to import the messages before the damage") from None  # fmt: skip
+                    raise DatasetError(
+                        f"{self.path} is truncated or corrupt: no intact footer/summary ({_describe(e)}); "
+                        "pass --allow-partial to import the messages before the damage"
+                    ) from None
                 return
         self.sound = True
         if summary is not None:
@@ -89,8 +102,10 @@ class McapSource:
                 except READ_ERRORS as e:
                     offset = f.tell()
                     if not self.allow_partial:
-                        raise DatasetError(f"{self.path} is corrupt near byte {offset} of {self.size} ({_describe(e)}); "
-                                           "pass --allow-partial to import the messages before the damage") from None  # fmt: skip
+                        raise DatasetError(
+                            f"{self.path} is corrupt near byte {offset} of {self.size} ({_describe(e)}); "
+                            "pass --allow-partial to import the messages before the damage"
+                        ) from None
                     self.damage = Damage(offset, _describe(e))
                     return
                 if type(rec) is Schema:

@@ -55,7 +55,8 @@ import numpy as np
 from mcap.records import Channel, Message, Schema
 
 from dwmp_data.episodes import EpisodeData, EpisodeMeta
-from dwmp_data.lerobot_io import DatasetError, EpisodeWriter, check_schema
+from dwmp_data.errors import DatasetError, ExistsError, MissingError, UsageError
+from dwmp_data.lerobot_io import EpisodeWriter, check_schema
 from dwmp_data.mcap_io import geometry as geo
 from dwmp_data.mcap_io.messages import ChannelReader
 from dwmp_data.mcap_io.reader import Damage, McapSource
@@ -67,8 +68,14 @@ assert PERIOD_NS * CONTROL_HZ == 1_000_000_000
 GAP_CHECKED = ("joint_states", "imu", "odometry", "depth")
 LINEAR, HOLD = "linear", "hold"
 #: role -> (resampling, grid offset in ns: commands are sampled just before the next frame).
-RESAMPLING = {"joint_states": (LINEAR, 0), "imu": (LINEAR, 0), "odometry": (LINEAR, 0), "depth": (HOLD, 0),
-              "target": (HOLD, 0), "command": (HOLD, PERIOD_NS - 1)}  # fmt: skip
+RESAMPLING = {
+    "joint_states": (LINEAR, 0),
+    "imu": (LINEAR, 0),
+    "odometry": (LINEAR, 0),
+    "depth": (HOLD, 0),
+    "target": (HOLD, 0),
+    "command": (HOLD, PERIOD_NS - 1),
+}
 SUPPORTED_ENCODINGS = {("cdr", "ros2msg"), ("protobuf", "protobuf")}
 REAL = dict(family="real", split="real", outcome="logged")
 
@@ -82,11 +89,11 @@ class ImportOptions:
 
     def __post_init__(self):
         if not self.max_gap_s > 0:
-            raise ValueError(f"max gap must be > 0 s, got {self.max_gap_s}")
+            raise UsageError(f"max gap must be > 0 s, got {self.max_gap_s}")
         if self.episode_s < 0 or self.min_episode_s < 0:
-            raise ValueError("episode lengths must be >= 0 s")
+            raise UsageError("episode lengths must be >= 0 s")
         if self.episode_s and self.episode_s < self.min_episode_s:
-            raise ValueError(f"--episode-s {self.episode_s} is shorter than --min-episode-s {self.min_episode_s}")
+            raise UsageError(f"--episode-s {self.episode_s} is shorter than --min-episode-s {self.min_episode_s}")
 
 
 # ------------------------------------------------------------------ the 50 Hz grid
@@ -160,7 +167,7 @@ class Stream:
             if t is None:
                 t, value = rd.decode_stamped(msg.data)
         self.stamps.append(t)
-        if self.decode_all or value is not None and rd.mode == "decode":
+        if self.decode_all or (value is not None and rd.mode == "decode"):
             self._keep(t, value if value is not None else rd.value(msg.data))
             self._prev = None
             return
@@ -184,7 +191,7 @@ class Stream:
         self.kept_t.append(t)
         self.kept_v.append(value)
 
-    def finish(self) -> "Stream":
+    def finish(self) -> Stream:
         """Keep a held stream's last message; sort the samples by time (first of equal stamps wins)."""
         if self._prev is not None and self.kind == HOLD and not self._prev[4]:
             t, rd, data, val, _ = self._prev
@@ -220,8 +227,10 @@ def check_channel(role: str, ch: Channel, schema: Schema | None) -> None:
     if schema is None:
         raise DatasetError(f"{ch.topic} has no schema; dwmp needs typed ROS 2 or protobuf messages")
     if (ch.message_encoding, schema.encoding) not in SUPPORTED_ENCODINGS:
-        raise DatasetError(f"{ch.topic}: message encoding {ch.message_encoding!r} with schema encoding {schema.encoding!r} "
-                           "is not supported; dwmp reads ROS 2 (cdr + ros2msg) and protobuf messages")  # fmt: skip
+        raise DatasetError(
+            f"{ch.topic}: message encoding {ch.message_encoding!r} with schema encoding {schema.encoding!r} "
+            "is not supported; dwmp reads ROS 2 (cdr + ros2msg) and protobuf messages"
+        )
     if schema_key(schema.name) not in ROLE_TYPES[role]:
         raise DatasetError(f"{ch.topic} is {schema.name}; the {role} role needs {' or '.join(ROLE_TYPES[role])}")
 
@@ -247,8 +256,10 @@ def check_topics(src: McapSource, tm: TopicMap, final: bool) -> list[str]:
     if missing:
         where = "the intact part of the log" if src.damage else "the log"
         have = "; ".join(src.topic_table()) or "no topics"
-        raise DatasetError(f"{src.path}: missing topic(s) {', '.join(missing)}; {where} has: {have}. "
-                           "Name the right topics in --map (topics.<role>), or set an optional role to null")  # fmt: skip
+        raise DatasetError(
+            f"{src.path}: missing topic(s) {', '.join(missing)}; {where} has: {have}. "
+            "Name the right topics in --map (topics.<role>), or set an optional role to null"
+        )
     return notes
 
 
@@ -286,8 +297,13 @@ def _scan(src: McapSource, tm: TopicMap, decode_all: frozenset[str], on_progress
     return {r: s.finish() for r, s in streams.items() if s.stamps}
 
 
-def convert_log(path: Path | str, tm: TopicMap, opts: ImportOptions = ImportOptions(),
-                on_progress: Callable[[int, int], None] | None = None, fast: bool = True) -> LogConversion:  # fmt: skip
+def convert_log(
+    path: Path | str,
+    tm: TopicMap,
+    opts: ImportOptions = ImportOptions(),
+    on_progress: Callable[[int, int], None] | None = None,
+    fast: bool = True,
+) -> LogConversion:
     """Read one MCAP log into episodes (nothing is written). ``fast=False`` decodes and keeps every
     message in full: slow, and the reference the fast paths are tested against."""
     src = McapSource(path, opts.allow_partial)
@@ -297,7 +313,9 @@ def convert_log(path: Path | str, tm: TopicMap, opts: ImportOptions = ImportOpti
     notes = []
     back = frozenset(r for r, s in streams.items() if s.went_back and not s.decode_all)
     if back:
-        notes.append(f"stamps go backwards on {', '.join(streams[r].topic for r in sorted(back))}: read again, decoding every message")
+        notes.append(
+            f"stamps go backwards on {', '.join(streams[r].topic for r in sorted(back))}: read again, decoding every message"
+        )
         streams = _scan(src, tm, back, None, fast)
     notes += check_topics(src, tm, final=True)
     silent = [r for r, t in tm.topics.items() if t and t in {c.topic for c in src.channels.values()} and r not in streams]
@@ -310,10 +328,14 @@ def convert_log(path: Path | str, tm: TopicMap, opts: ImportOptions = ImportOpti
         notes.append(f"damaged at byte {src.damage.offset} of {src.size} ({src.damage.problem}): imported what came before")
     orient = streams.get("imu")
     if orient is not None and orient.v is not None and np.isnan(orient.v[:, 0]).any() and "odometry" not in streams:
-        raise DatasetError(f"{orient.topic} reports no orientation (orientation_covariance[0] = -1) and no odometry is "
-                           "mapped: gravity_b cannot be derived; map an odometry topic")  # fmt: skip
+        raise DatasetError(
+            f"{orient.topic} reports no orientation (orientation_covariance[0] = -1) and no odometry is "
+            "mapped: gravity_b cannot be derived; map an odometry topic"
+        )
     if "target" in streams and tm.target_frame == "world" and "odometry" not in streams:
-        raise DatasetError("target_frame: world needs odometry for the base pose; map an odometry topic or set target_frame: heading")
+        raise DatasetError(
+            "target_frame: world needs odometry for the base pose; map an odometry topic or set target_frame: heading"
+        )
 
     max_gap = int(round(opts.max_gap_s * 1e9))
     valid: list[tuple[int, int]] | None = None
@@ -325,8 +347,9 @@ def convert_log(path: Path | str, tm: TopicMap, opts: ImportOptions = ImportOpti
     min_frames = max(1, int(round(opts.min_episode_s * CONTROL_HZ)))
     keep = [p for p in pieces if len(p) >= min_frames]
     episodes = [build_episode(streams, ticks, tm, Path(path).name) for ticks in keep]
-    return LogConversion(Path(path), episodes, notes, len(pieces) - len(keep), src.damage,
-                         {r: len(s.stamps) for r, s in streams.items()})  # fmt: skip
+    return LogConversion(
+        Path(path), episodes, notes, len(pieces) - len(keep), src.damage, {r: len(s.stamps) for r, s in streams.items()}
+    )
 
 
 def _pieces(valid: list[tuple[int, int]], opts: ImportOptions) -> list[np.ndarray]:
@@ -426,20 +449,44 @@ def build_episode(streams: dict[str, Stream], ticks: np.ndarray, tm: TopicMap, s
     else:
         depth = np.zeros((T, *DEPTH_SHAPE), np.uint16)
 
-    state = pack_rows(STATE, joint_pos=pos, joint_vel=vel, gravity_b=geo.gravity_in_body(quat),
-                      lin_vel_b=odom["lin"] if odom else np.zeros((T, 3)),
-                      ang_vel_b=imu["ang"] if imu is not None else odom["ang"],
-                      prev_action=prev_action, gait_clock=free_gait_clock(T))  # fmt: skip
+    state = pack_rows(
+        STATE,
+        joint_pos=pos,
+        joint_vel=vel,
+        gravity_b=geo.gravity_in_body(quat),
+        lin_vel_b=odom["lin"] if odom else np.zeros((T, 3)),
+        ang_vel_b=imu["ang"] if imu is not None else odom["ang"],
+        prev_action=prev_action,
+        gait_clock=free_gait_clock(T),
+    )
     obstacles = {f"obstacle{i}": np.zeros((T, PRIVILEGED.block(f"obstacle{i}").size)) for i in range(MAX_PRIMITIVES)}
     priv = pack_rows(PRIVILEGED, base_pos_w=base_pos, base_quat_w=base_quat, target_w=target_w, **obstacles)
-    meta = EpisodeMeta(plan_index=-1, seed=int(ticks[0] // 1_000_000), difficulty=0.0, scene="", length=T,
-                       policy_id=f"mcap:{source}", phase="real", exploration=-1, contact_steps=-1, episode_return=0.0,
-                       **REAL)  # fmt: skip
+    meta = EpisodeMeta(
+        plan_index=-1,
+        seed=int(ticks[0] // 1_000_000),
+        difficulty=0.0,
+        scene="",
+        length=T,
+        policy_id=f"mcap:{source}",
+        phase="real",
+        exploration=-1,
+        contact_steps=-1,
+        episode_return=0.0,
+        **REAL,
+    )
     done = np.zeros(T, bool)
     done[-1] = True
-    ep = EpisodeData(state=state, target=pack_rows(TARGET, target_h=target_h), depth_mm=depth,
-                     action=pack_rows(ACTION, joint_target=action), reward=np.zeros(T, np.float32), done=done,
-                     success=np.zeros(T, bool), privileged=priv, meta=meta)  # fmt: skip
+    ep = EpisodeData(
+        state=state,
+        target=pack_rows(TARGET, target_h=target_h),
+        depth_mm=depth,
+        action=pack_rows(ACTION, joint_target=action),
+        reward=np.zeros(T, np.float32),
+        done=done,
+        success=np.zeros(T, bool),
+        privileged=priv,
+        meta=meta,
+    )
     if not all(np.isfinite(a).all() for a in (ep.state, ep.target, ep.action, ep.privileged)):
         raise DatasetError(f"{source}: the log holds NaN or inf values in the episode starting at {ticks[0]} ns")
     return ep
@@ -454,9 +501,18 @@ class ImportResult:
     interrupted: bool
 
 
-def import_logs(paths: list[Path], tm: TopicMap, dest: Path, repo_id: str, opts: ImportOptions = ImportOptions(),
-                append: bool = False, checkpoint_s: float = 10.0, on_read=None, on_write=None,
-                log=print) -> ImportResult:  # fmt: skip
+def import_logs(
+    paths: list[Path],
+    tm: TopicMap,
+    dest: Path,
+    repo_id: str,
+    opts: ImportOptions = ImportOptions(),
+    append: bool = False,
+    checkpoint_s: float = 10.0,
+    on_read=None,
+    on_write=None,
+    log=print,
+) -> ImportResult:
     """Convert every log, then write all their episodes through the collector's EpisodeWriter.
 
     ``on_read(path, done_bytes, total_bytes)`` and ``on_write(done_frames, total_frames)`` report
@@ -464,21 +520,23 @@ def import_logs(paths: list[Path], tm: TopicMap, dest: Path, repo_id: str, opts:
     """
     dest = Path(dest)
     if not paths:
-        raise ValueError("give at least one .mcap log")
+        raise UsageError("give at least one .mcap log")
     if append:
         if not dest.exists():
-            raise FileNotFoundError(f"--append: {dest} does not exist (drop --append to create it)")
+            raise MissingError(f"--append: {dest} does not exist (drop --append to create it)")
         check_schema(dest)
     elif dest.exists():
-        raise FileExistsError(f"{dest} already exists; pass --append to add these logs to it, or choose another --repo-id")
+        raise ExistsError(f"{dest} already exists; pass --append to add these logs to it, or choose another --repo-id")
     logs = []
     for p in paths:
         cb = (lambda done, total, p=p: on_read(p, done, total)) if on_read else None
         logs.append(convert_log(p, tm, opts, cb))
     episodes = [e for lc in logs for e in lc.episodes]
     if not episodes:
-        raise DatasetError(f"no span of at least {opts.min_episode_s:g} s with every stream present (gaps under "
-                           f"{opts.max_gap_s:g} s) in {', '.join(str(p) for p in paths)}; nothing was written")  # fmt: skip
+        raise DatasetError(
+            f"no span of at least {opts.min_episode_s:g} s with every stream present (gaps under "
+            f"{opts.max_gap_s:g} s) in {', '.join(str(p) for p in paths)}; nothing was written"
+        )
     total = sum(len(e) for e in episodes)
     writer = EpisodeWriter(dest, repo_id, "resume" if append else "create", checkpoint_s, log=log)
     written = frames = 0

@@ -35,8 +35,7 @@ FIELDS: dict[str, str] = {
         "geometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance"
     ),
     "sensor_msgs/Image": (
-        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\n"
-        "uint32 step\nuint8[] data"
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data"
     ),
     "nav_msgs/Odometry": (
         "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
@@ -89,7 +88,7 @@ class Ros2LogWriter:
     def __init__(self, output: str | Path | IO[bytes], chunk_size: int = 1024 * 1024):
         from mcap_ros2.writer import Writer
 
-        self._file = open(output, "wb") if isinstance(output, (str, Path)) else None
+        self._file = open(output, "wb") if isinstance(output, (str, Path)) else None  # noqa: SIM115 (closed in close())
         self._writer = Writer(self._file or output, chunk_size=chunk_size)
         self._schemas = {}
 
@@ -102,34 +101,95 @@ class Ros2LogWriter:
         self._writer.write_message(topic, self._schema(type_name), msg, log_time=int(t_ns if log_time is None else log_time))
 
     def joint_state(self, topic: str, t_ns: int, names: Sequence[str], position, velocity=(), effort=(), **kw) -> None:
-        self.write(topic, "sensor_msgs/msg/JointState", {
-            "header": _header(t_ns, ""), "name": list(names), "position": [float(x) for x in position],
-            "velocity": [float(x) for x in velocity], "effort": [float(x) for x in effort]}, t_ns, **kw)  # fmt: skip
+        self.write(
+            topic,
+            "sensor_msgs/msg/JointState",
+            {
+                "header": _header(t_ns, ""),
+                "name": list(names),
+                "position": [float(x) for x in position],
+                "velocity": [float(x) for x in velocity],
+                "effort": [float(x) for x in effort],
+            },
+            t_ns,
+            **kw,
+        )
 
-    def imu(self, topic: str, t_ns: int, quat_wxyz, ang_vel, lin_acc=(0.0, 0.0, 9.81), frame_id: str = "imu_link",
-            has_orientation: bool = True, **kw) -> None:  # fmt: skip
+    def imu(
+        self,
+        topic: str,
+        t_ns: int,
+        quat_wxyz,
+        ang_vel,
+        lin_acc=(0.0, 0.0, 9.81),
+        frame_id: str = "imu_link",
+        has_orientation: bool = True,
+        **kw,
+    ) -> None:
         cov = [0.0] * 9 if has_orientation else [-1.0] + [0.0] * 8  # sensor_msgs: cov[0] = -1 means "no orientation"
-        self.write(topic, "sensor_msgs/msg/Imu", {
-            "header": _header(t_ns, frame_id), "orientation": _quat_xyzw(quat_wxyz), "orientation_covariance": cov,
-            "angular_velocity": _xyz(ang_vel), "angular_velocity_covariance": [0.0] * 9,
-            "linear_acceleration": _xyz(lin_acc), "linear_acceleration_covariance": [0.0] * 9}, t_ns, **kw)  # fmt: skip
+        self.write(
+            topic,
+            "sensor_msgs/msg/Imu",
+            {
+                "header": _header(t_ns, frame_id),
+                "orientation": _quat_xyzw(quat_wxyz),
+                "orientation_covariance": cov,
+                "angular_velocity": _xyz(ang_vel),
+                "angular_velocity_covariance": [0.0] * 9,
+                "linear_acceleration": _xyz(lin_acc),
+                "linear_acceleration_covariance": [0.0] * 9,
+            },
+            t_ns,
+            **kw,
+        )
 
-    def odometry(self, topic: str, t_ns: int, pos, quat_wxyz, lin_vel, ang_vel, frame_id: str = "odom",
-                 child_frame_id: str = "pelvis", **kw) -> None:  # fmt: skip
-        self.write(topic, "nav_msgs/msg/Odometry", {
-            "header": _header(t_ns, frame_id), "child_frame_id": child_frame_id,
-            "pose": {"pose": {"position": _xyz(pos), "orientation": _quat_xyzw(quat_wxyz)}, "covariance": [0.0] * 36},
-            "twist": {"twist": {"linear": _xyz(lin_vel), "angular": _xyz(ang_vel)}, "covariance": [0.0] * 36}}, t_ns, **kw)  # fmt: skip
+    def odometry(
+        self,
+        topic: str,
+        t_ns: int,
+        pos,
+        quat_wxyz,
+        lin_vel,
+        ang_vel,
+        frame_id: str = "odom",
+        child_frame_id: str = "pelvis",
+        **kw,
+    ) -> None:
+        self.write(
+            topic,
+            "nav_msgs/msg/Odometry",
+            {
+                "header": _header(t_ns, frame_id),
+                "child_frame_id": child_frame_id,
+                "pose": {"pose": {"position": _xyz(pos), "orientation": _quat_xyzw(quat_wxyz)}, "covariance": [0.0] * 36},
+                "twist": {"twist": {"linear": _xyz(lin_vel), "angular": _xyz(ang_vel)}, "covariance": [0.0] * 36},
+            },
+            t_ns,
+            **kw,
+        )
 
-    def image(self, topic: str, t_ns: int, image: np.ndarray, encoding: str | None = None,
-              frame_id: str = "depth_camera", **kw) -> None:  # fmt: skip
+    def image(
+        self, topic: str, t_ns: int, image: np.ndarray, encoding: str | None = None, frame_id: str = "depth_camera", **kw
+    ) -> None:
         """A depth image: uint16 -> ``16UC1`` (mm), float32 -> ``32FC1`` (m), unless ``encoding`` says otherwise."""
         img = np.ascontiguousarray(image)
         assert img.ndim == 2, f"image must be (H, W), got {img.shape}"
         enc = encoding or {np.dtype(np.uint16): "16UC1", np.dtype(np.float32): "32FC1"}[img.dtype]
-        self.write(topic, "sensor_msgs/msg/Image", {
-            "header": _header(t_ns, frame_id), "height": img.shape[0], "width": img.shape[1], "encoding": enc,
-            "is_bigendian": int(img.dtype.byteorder == ">"), "step": img.strides[0], "data": img.tobytes()}, t_ns, **kw)  # fmt: skip
+        self.write(
+            topic,
+            "sensor_msgs/msg/Image",
+            {
+                "header": _header(t_ns, frame_id),
+                "height": img.shape[0],
+                "width": img.shape[1],
+                "encoding": enc,
+                "is_bigendian": int(img.dtype.byteorder == ">"),
+                "step": img.strides[0],
+                "data": img.tobytes(),
+            },
+            t_ns,
+            **kw,
+        )
 
     def point(self, topic: str, t_ns: int, xyz, frame_id: str = "odom", **kw) -> None:
         self.write(topic, "geometry_msgs/msg/PointStamped", {"header": _header(t_ns, frame_id), "point": _xyz(xyz)}, t_ns, **kw)
@@ -139,7 +199,7 @@ class Ros2LogWriter:
         if self._file is not None:
             self._file.close()
 
-    def __enter__(self) -> "Ros2LogWriter":
+    def __enter__(self) -> Ros2LogWriter:
         return self
 
     def __exit__(self, *exc) -> None:

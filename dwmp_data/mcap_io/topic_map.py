@@ -25,7 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from dwmp_data.lerobot_io import DatasetError
+from dwmp_data.errors import DatasetError, MissingError
 from dwmp_data.spec import JOINT_NAMES
 
 #: role -> accepted schema names (ROS 2 names without "/msg/", Foxglove protobuf full names).
@@ -87,8 +87,13 @@ class TopicMap:
 
     def to_dict(self) -> dict:
         renamed = {d: n for d, n in zip(JOINT_NAMES, self.joints) if d != n}
-        return {"clock": self.clock, "topics": dict(self.topics), "joints": renamed,
-                "odometry_twist_frame": self.odometry_twist_frame, "target_frame": self.target_frame}  # fmt: skip
+        return {
+            "clock": self.clock,
+            "topics": dict(self.topics),
+            "joints": renamed,
+            "odometry_twist_frame": self.odometry_twist_frame,
+            "target_frame": self.target_frame,
+        }
 
 
 def _choice(key: str, value, allowed) -> None:
@@ -126,14 +131,17 @@ def _parse_joints(spec, source: str) -> tuple[str, ...]:
         return JOINT_NAMES
     if isinstance(spec, list):
         if len(spec) != len(JOINT_NAMES) or not all(isinstance(s, str) for s in spec):
-            raise DatasetError(f"{source}: joints as a list must hold {len(JOINT_NAMES)} names in dataset order "
-                               f"({JOINT_NAMES[0]}, ..., {JOINT_NAMES[-1]}), got {len(spec)}")  # fmt: skip
+            raise DatasetError(
+                f"{source}: joints as a list must hold {len(JOINT_NAMES)} names in dataset order "
+                f"({JOINT_NAMES[0]}, ..., {JOINT_NAMES[-1]}), got {len(spec)}"
+            )
         return tuple(spec)
     if isinstance(spec, dict):
         unknown = sorted(set(spec) - set(JOINT_NAMES))
         if unknown:
-            raise DatasetError(f"{source}: joints names unknown dataset joint(s) {unknown}; keys must be G1 joint names "
-                               f"such as {JOINT_NAMES[0]}")  # fmt: skip
+            raise DatasetError(
+                f"{source}: joints names unknown dataset joint(s) {unknown}; keys must be G1 joint names such as {JOINT_NAMES[0]}"
+            )
         return tuple(str(spec.get(n, n)) for n in JOINT_NAMES)
     raise DatasetError(f"{source}: joints must be a mapping (dataset name -> log name) or a list of {len(JOINT_NAMES)} names")
 
@@ -146,7 +154,7 @@ def load_map(path: Path | str | None) -> TopicMap:
 
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"map file {path} does not exist")
+        raise MissingError(f"map file {path} does not exist")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:

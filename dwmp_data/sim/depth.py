@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from dwmp_data.errors import UsageError
 from dwmp_data.sim.robot import WORLD_GROUP
 from dwmp_data.spec import CONTROL_HZ, DEPTH_FAR, DEPTH_SHAPE
 
@@ -40,11 +41,11 @@ class DepthConfig:
 
     def __post_init__(self):
         if self.height < 4 or self.width < 4:
-            raise ValueError(f"depth image must be at least 4x4, got {self.height}x{self.width}")
+            raise UsageError(f"depth image must be at least 4x4, got {self.height}x{self.width}")
         if not 10.0 <= self.fov_deg < 170.0:
-            raise ValueError(f"fov_deg must be in [10, 170), got {self.fov_deg}")
+            raise UsageError(f"fov_deg must be in [10, 170), got {self.fov_deg}")
         if CONTROL_HZ % self.rate_hz:
-            raise ValueError(f"depth rate {self.rate_hz} Hz must divide the {CONTROL_HZ} Hz control rate")
+            raise UsageError(f"depth rate {self.rate_hz} Hz must divide the {CONTROL_HZ} Hz control rate")
 
     @property
     def every(self) -> int:
@@ -80,8 +81,20 @@ class DepthCamera:
         """Clean z-depth (H, W) float32 in metres, from the camera pose in simulation data ``d``."""
         xmat = d.cam_xmat[self.cam_id].reshape(3, 3)
         np.matmul(self._dirs_cam, xmat.T, out=self._vec.reshape(-1, 3))
-        mujoco.mj_multiRay(self.world, self._world_data, d.cam_xpos[self.cam_id], self._vec, self._groups, 1, -1,
-                           self._geom, self._dist, None, len(self._dist), self._cutoff)  # fmt: skip
+        mujoco.mj_multiRay(
+            self.world,
+            self._world_data,
+            d.cam_xpos[self.cam_id],
+            self._vec,
+            self._groups,
+            1,
+            -1,
+            self._geom,
+            self._dist,
+            None,
+            len(self._dist),
+            self._cutoff,
+        )
         depth = np.where(self._geom >= 0, self._dist, self.cfg.far)
         return np.minimum(depth, self.cfg.far).astype(np.float32).reshape(self.cfg.height, self.cfg.width)
 

@@ -151,7 +151,7 @@ class G1ObstacleEnv:
 
     def _up_z(self) -> float:
         """z of the pelvis up axis in the world (cos of the tilt)."""
-        w, x, y, _ = self.d.qpos[3:7]
+        _w, x, y, _ = self.d.qpos[3:7]
         return 1 - 2 * (x * x + y * y)
 
     def _obstacle_contact(self) -> bool:

@@ -23,9 +23,4 @@ class RewardConfig:
 
 
 def task_reward(cfg: RewardConfig, prev_dist: float, dist: float, contact: bool, success: bool) -> float:
-    return (
-        cfg.w_progress * (prev_dist - dist)
-        - cfg.w_contact * float(contact)
-        + cfg.w_success * float(success)
-        + cfg.w_alive
-    )
+    return cfg.w_progress * (prev_dist - dist) - cfg.w_contact * float(contact) + cfg.w_success * float(success) + cfg.w_alive

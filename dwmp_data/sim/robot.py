@@ -28,7 +28,7 @@ from dwmp_data.spec import DEFAULT_JOINT_POS, EFFORT_LIMITS, JOINT_NAMES, NUM_JO
 WORLD_GROUP = 0
 OBSTACLE_PREFIX = "obstacle/"
 CAMERA_NAME = "depth_cam"
-#: D435 mount on torso_link (DESIGN.md §3): position and downward pitch.
+#: D435 mount on torso_link (docs/g1_facts.md §4): position and downward pitch.
 CAMERA_POS = (0.0576, 0.0175, 0.4299)
 CAMERA_PITCH = 0.8308
 INIT_BASE_HEIGHT = 0.793
@@ -53,7 +53,7 @@ def policy_metadata(policy: str = "fastsac") -> dict:
 def policy_gains(policy: str = "fastsac") -> Gains:
     meta = policy_metadata(policy)
     if tuple(meta["dof_names"]) != JOINT_NAMES:
-        raise RuntimeError(f"walking policy {policy!r} joint order differs from dwmp's wire format")
+        raise assets.AssetError(f"walking policy {policy!r} joint order differs from dwmp's wire format")
     return Gains(np.asarray(meta["kp"], float), np.asarray(meta["kd"], float))
 
 
@@ -172,7 +172,7 @@ class ModelIndex:
     torso_body: int
 
     @classmethod
-    def of(cls, m: mujoco.MjModel) -> "ModelIndex":
+    def of(cls, m: mujoco.MjModel) -> ModelIndex:
         jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
         assert min(jids) >= 0 and len(jids) == NUM_JOINTS
         acts = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in JOINT_NAMES]
@@ -217,8 +217,9 @@ class KinematicsReplay:
     body_names: tuple[str, ...]
 
 
-def replay_kinematics(base_pos: np.ndarray, base_quat: np.ndarray, joint_pos: np.ndarray,
-                      policy: str = "fastsac") -> KinematicsReplay:  # fmt: skip
+def replay_kinematics(
+    base_pos: np.ndarray, base_quat: np.ndarray, joint_pos: np.ndarray, policy: str = "fastsac"
+) -> KinematicsReplay:
     """Put the G1 in each recorded pose (pelvis position, quaternion w, x, y, z, joint angles) and
     read where the depth camera and the links were: what the privileged base pose alone cannot say."""
     T = len(base_pos)

@@ -1,6 +1,6 @@
 """Obstacle scenes: deterministic functions of (family, split, seed, difficulty).
 
-Geometry follows the HumanoidPF procedural generator (DESIGN.md §4): walking direction +x,
+Geometry follows the HumanoidPF procedural generator (docs/g1_facts.md §6): walking direction +x,
 each obstacle spans 2 m across the path. A scene is a list of *components* (one ceiling, bar or
 slit wall each, in the order the robot meets them) expanded into MuJoCo *primitives* (boxes and
 cylinders). The :class:`SceneRecord` is what every dataset episode stores.
@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from dwmp_data.errors import SceneError
 from dwmp_data.spec import MAX_PRIMITIVES, OBSTACLE_FIELDS, PRIVILEGED
 
 FAMILIES = ("ceil", "bar", "narrow", "mbar", "mceilbar")
@@ -36,10 +37,6 @@ FAMILY_COMPONENTS: dict[str, tuple[str, ...]] = {
 #: The slit of the multi-obstacle families is fixed at 0.9 m (HumanoidPF).
 MULTI_SLIT = 0.9
 SPAN_Y = 1.0  # half width of every obstacle across the path
-
-
-class SceneError(ValueError):
-    """Unknown family / split or out-of-range parameters."""
 
 
 def parse_families(text: str | list[str]) -> list[str]:
@@ -144,15 +141,23 @@ class SceneRecord:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SceneRecord":
+    def from_dict(cls, d: dict) -> SceneRecord:
         if d.get("version") != SCENE_VERSION:
             raise SceneError(f"scene record version {d.get('version')} is not supported (expected {SCENE_VERSION})")
         comps = tuple(Component(c["kind"], tuple(c["center"]), c["yaw"], dict(c["params"])) for c in d["components"])
-        return cls(d["family"], d["split"], int(d["seed"]), float(d["difficulty"]), comps, tuple(d["target"]),
-                   d["version"], tuple(d["primitives"]))  # fmt: skip
+        return cls(
+            d["family"],
+            d["split"],
+            int(d["seed"]),
+            float(d["difficulty"]),
+            comps,
+            tuple(d["target"]),
+            d["version"],
+            tuple(d["primitives"]),
+        )
 
     @classmethod
-    def from_json(cls, text: str) -> "SceneRecord":
+    def from_json(cls, text: str) -> SceneRecord:
         return cls.from_dict(json.loads(text))
 
     def primitive_table(self) -> np.ndarray:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dwmp_data.errors import UsageError
 from dwmp_data.spec import CONTROL_HZ
 
 
@@ -42,7 +43,7 @@ def parse_levels(text: str) -> tuple[int, ...]:
     except ValueError:
         levels = ()
     if not levels or any(lv not in range(len(LEVELS)) for lv in levels):
-        raise ValueError(f"exploration levels must be 'all' or a comma list of 0..{len(LEVELS) - 1}, got {text!r}")
+        raise UsageError(f"exploration levels must be 'all' or a comma list of 0..{len(LEVELS) - 1}, got {text!r}")
     return levels
 
 

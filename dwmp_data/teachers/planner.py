@@ -85,8 +85,12 @@ class DirectionField:
 
     def speed_for(self, mode: str) -> float:
         c = self.cfg
-        return {"crouch": c.crouch_speed, "deep_crouch": c.crouch_speed * 0.8, "bar": c.bar_speed,
-                "sideways": c.sideways_speed}.get(mode, c.cruise_speed)  # fmt: skip
+        return {
+            "crouch": c.crouch_speed,
+            "deep_crouch": c.crouch_speed * 0.8,
+            "bar": c.bar_speed,
+            "sideways": c.sideways_speed,
+        }.get(mode, c.cruise_speed)
 
     def __call__(self, pos) -> Guidance:
         px, py = float(pos[0]), float(pos[1])

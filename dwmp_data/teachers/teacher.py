@@ -20,11 +20,17 @@ from dwmp_data.teachers.exploration import LEVELS, Explorer
 from dwmp_data.teachers.planner import DirectionField, PlannerConfig, _wrap
 from dwmp_data.teachers.walking import CROUCH, DEEP_CROUCH, TUCKED, UPRIGHT, WalkingController
 
-#: Walking-policy tracking ratios measured on flat ground (DESIGN.md §3): commands are scaled
+#: Walking-policy tracking ratios measured on flat ground (docs/g1_facts.md §3): commands are scaled
 #: up so that the achieved velocity matches the planner's.
 TRACK_VX, TRACK_VY = 0.8, 0.5
-MODE_POSTURE = {"upright": UPRIGHT, "bar": UPRIGHT, "crouch": CROUCH, "deep_crouch": DEEP_CROUCH,
-                "tucked": TUCKED, "sideways": TUCKED}  # fmt: skip
+MODE_POSTURE = {
+    "upright": UPRIGHT,
+    "bar": UPRIGHT,
+    "crouch": CROUCH,
+    "deep_crouch": DEEP_CROUCH,
+    "tucked": TUCKED,
+    "sideways": TUCKED,
+}
 
 
 @dataclass(frozen=True)

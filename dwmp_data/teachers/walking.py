@@ -1,4 +1,4 @@
-"""The pretrained G1 29-dof walking policy (holosoma, ONNX), run exactly per DESIGN.md §3.
+"""The pretrained G1 29-dof walking policy (holosoma, ONNX), run exactly per docs/g1_facts.md §2.
 
 Its observation is 100 floats, terms in alphabetical order of their names (the layout below);
 it outputs 29 raw actions and the joint targets are ``default + 0.25 * action``. Postures shift
@@ -73,10 +73,13 @@ def crouch(dk: float, lean: float, waist_pitch: float = 0.5, name: str = "crouch
 def _tuck() -> dict[str, float]:
     """Arms tucked: shoulder pitch 0, shoulder roll 0.1 inward, elbow 1.5 (absolute)."""
     absolute = {
-        "left_shoulder_pitch_joint": 0.0, "right_shoulder_pitch_joint": 0.0,
-        "left_shoulder_roll_joint": -0.1, "right_shoulder_roll_joint": 0.1,
-        "left_elbow_joint": 1.5, "right_elbow_joint": 1.5,
-    }  # fmt: skip
+        "left_shoulder_pitch_joint": 0.0,
+        "right_shoulder_pitch_joint": 0.0,
+        "left_shoulder_roll_joint": -0.1,
+        "right_shoulder_roll_joint": 0.1,
+        "left_elbow_joint": 1.5,
+        "right_elbow_joint": 1.5,
+    }
     return {k: v - DEFAULT_JOINT_POS[JOINT_NAMES.index(k)] for k, v in absolute.items()}
 
 
@@ -84,7 +87,6 @@ UPRIGHT = Posture("upright")
 CROUCH = crouch(0.6, 0.1)
 DEEP_CROUCH = crouch(0.95, 0.15, name="deep_crouch")
 TUCKED = Posture("tucked", _offsets(**_tuck()))
-POSTURES = {p.name: p for p in (UPRIGHT, CROUCH, DEEP_CROUCH, TUCKED)}
 
 
 def rot_y(angle: float) -> np.ndarray:

@@ -1,0 +1,394 @@
+"""Render RESULTS.md's tables from the JSON the benchmark scripts write, so a table cannot drift
+from the run it shows.
+
+Every region of RESULTS.md between ``<!-- generated:STEM -->`` and ``<!-- /generated -->`` is
+rewritten from ``results/STEM.json`` by the renderer named in its ``benchmark`` field; the
+hand-written interpretation around the regions is left alone. A region whose JSON does not exist
+yet is kept as it is (and reported as skipped), so a benchmark too long to re-run keeps its old
+text until its next run.
+
+    python benchmarks/report.py            # rewrite RESULTS.md
+    python benchmarks/report.py --check    # exit 1 if RESULTS.md differs from what the JSON gives
+
+Standard library only: the check runs in the fast test suite.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import re
+import sys
+from pathlib import Path
+
+BENCH_DIR = Path(__file__).resolve().parent
+REGION = re.compile(r"<!-- generated:(?P<stem>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)<!-- /generated -->", re.DOTALL)
+MARKER = re.compile(r"<!-- (generated:[^ ]*|/generated) -->")
+
+RENDERERS = {}
+
+
+class ReportError(Exception):
+    """RESULTS.md or a results file is malformed."""
+
+
+def renders(name: str):
+    def register(fn):
+        RENDERERS[name] = fn
+        return fn
+
+    return register
+
+
+# ------------------------------------------------------------------ formatting helpers
+def num(x: float, digits: int = 0) -> str:
+    """Thousands separators, fixed decimals; '—' for a missing value."""
+    return "—" if x is None else f"{x:,.{digits}f}"
+
+
+def verdict(value: float, target: float, at_least: bool = True) -> str:
+    ok = value >= target if at_least else value <= target
+    return "met" if ok else "not met"
+
+
+def table(header: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return out + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def provenance(rec: dict, source: str, libs: tuple[str, ...]) -> str:
+    """One line saying exactly how, when and where the numbers were produced."""
+    m, v, g = rec["machine"], rec["versions"], rec.get("git") or {}
+    load = m.get("load_avg_start"), m.get("load_avg_end")
+    load_txt = f"1-min load average {load[0][0]:.2f} → {load[1][0]:.2f}" if all(load) else "load not recorded"
+    usable = f", {m['cpus_usable']} used" if m.get("cpus_usable") not in (None, m.get("cpus")) else ""
+    libs_txt = ", ".join([f"Python {v['python']}"] + [f"{lib} {v[lib]}" for lib in libs if lib in v])
+    commit = g.get("commit")
+    code = "commit unknown" if not commit else f"commit {commit[:7]}" + (" + uncommitted changes" if g.get("dirty") else "")
+    return (
+        f"_Run `{rec['command']}` on {rec['date'][:10]} ({num(rec['wall_s'])} s wall): {m['cpu']}, "
+        f"{m['cpus']} CPUs{usable}, {load_txt}; {libs_txt}; {code}. "
+        f"Source: `{source}`._"
+    )
+
+
+# ------------------------------------------------------------------ one renderer per benchmark
+@renders("sim_speed")
+def _sim_speed(r: dict, args: dict) -> list[str]:
+    out = table(
+        ["loop", "× real time", "µs per control step"],
+        [
+            ["physics only (`mj_step` replaying the same targets)", f"{r['physics_rt']:.1f}×", num(r["physics_us_per_step"])],
+            ["sim + teacher + depth", f"{r['full_rt']:.1f}×", num(r["full_us_per_step"])],
+        ],
+    )
+    return out + [
+        "",
+        f"{r['scenes']} scenes ({args['episodes_per_family']} per family), {num(r['control_steps'])} control steps "
+        f"({num(r['simulated_s'])} s simulated); time ratio full / physics {r['ratio_full_physics']:.2f}.",
+        f"Target ≥ {r['target_full_rt']:g}× real time on one core: "
+        f"**{verdict(r['full_rt'], r['target_full_rt'])} ({r['full_rt']:.1f}×)**.",
+    ]
+
+
+@renders("teacher_eval")
+def _teacher_eval(r: dict, args: dict) -> list[str]:
+    rows, default = [], []
+    for x in r["rows"]:
+        diff = "0 (default)" if x["what"] == "default" else f"{x['difficulty']:.1f} ({x['what']})"
+        rows.append(
+            [x["family"], x["split"], diff, str(x["episodes"])]
+            + [f"{x[k]:.2f}" for k in ("success", "contact", "fall", "timeout", "clean_success")]
+        )
+        if x["what"] == "default":
+            default.append(x)
+    out = table(["family", "split", "difficulty", "episodes", "success", "contact", "fall", "timeout", "clean success"], rows)
+    low = min(x["success"] for x in default)
+    lowest = ", ".join(f"{x['family']} {x['split']}" for x in default if x["success"] == low)
+    return out + [
+        "",
+        f"Target ≥ {r['target_success']:g} success on every family at the default difficulty, seen and unseen: "
+        f"**{verdict(low, r['target_success'])}** (lowest: {low:.2f}, {lowest}).",
+    ]
+
+
+@renders("collect_speed")
+def _collect_speed(r: dict, args: dict) -> list[str]:
+    rows = [[w, num(x["sim_fps"]), num(x["collect_fps"]), f"{x['writer_busy']:.2f}"] for w, x in r["workers"].items()]
+    out = table(["workers", "sim only (frames/s)", "dwmp collect (frames/s)", "writer busy (fraction of wall time)"], rows)
+    r1, r2 = r["collect_over_sim_1"], r["collect_2_over_1"]
+    t1, t2 = r["target_collect_over_sim_1"], r["target_collect_2_over_1"]
+    return out + [
+        "",
+        f"Plan: {r['episodes']} episodes of {r['scenes']}, {num(r['frames'])} frames.",
+        f"- collect / sim only, one worker: **{r1:.2f} — {verdict(r1, t1)}** (target ≥ {t1:g})",
+        f"- collect with two workers / one worker: **{r2:.2f} — {verdict(r2, t2)}** (target ≥ {t2:g})",
+    ]
+
+
+@renders("sampler_speed")
+def _sampler_speed(r: dict, args: dict) -> list[str]:
+    out = table(
+        [f"loader ({r['seq_len']}-step windows with depth, batch {r['batch']})", "windows/s"],
+        [
+            ["dwmp `WindowSampler`", num(r["sampler_windows_per_s"])],
+            ["stock `LeRobotDataset(delta_timestamps=...)`", num(r["stock_windows_per_s"], 1)],
+        ],
+    )
+    built = "" if r["dataset_build_s"] is None else f" built in {num(r['dataset_build_s'])} s;"
+    return out + [
+        "",
+        f"Dataset {num(r['frames'])} frames, {num(r['episodes'])} episodes;{built} frame cache ready in "
+        f"{r['frame_cache_s']:.1f} s; stock dataset opened in {r['stock_open_s']:.1f} s; anonymous RSS "
+        f"{num(r['rss_anon_mb'])} MB → peak {num(r['rss_anon_peak_mb'])} MB while sampling.",
+        f"Ratio **{num(r['ratio'])}× — {verdict(r['ratio'], r['target_ratio'])}** (target ≥ {r['target_ratio']:g}×).",
+    ]
+
+
+@renders("world_model_speed")
+def _world_model_speed(r: dict, args: dict) -> list[str]:
+    rows = []
+    for latent, x in r["inference"].items():
+        paper = r["paper_ms"][latent]
+        ratio = x["dwmp onnx"] / x["dreamer onnx"]
+        diff = max(x["onnx_max_abs_diff"].values())
+        rows.append(
+            [
+                latent,
+                f"{paper:g} ms",
+                f"{paper / 10:.3f} ms",
+                f"**{x['dwmp onnx']:.3f} ms** ({verdict(x['dwmp onnx'], paper / 10, at_least=False)})",
+                f"{x['dreamer onnx']:.3f} ms",
+                f"{ratio:.2f}",
+                f"{x['dwmp eager']:.3f} ms",
+                f"{x['dreamer eager']:.3f} ms",
+                f"{diff:.0e}",
+            ]
+        )
+    out = table(
+        [
+            "latent",
+            "paper (Table IV)",
+            "target (≤ 1/10)",
+            "dwmp ONNX",
+            "Dreamer ONNX",
+            "dwmp / Dreamer ONNX",
+            "dwmp eager",
+            "Dreamer eager",
+            "ONNX vs torch max abs diff",
+        ],
+        rows,
+    )
+    out += [
+        "",
+        f"Inference: batch 1, one thread, best of 10 interleaved blocks ({num(args['calls'])} calls per "
+        "candidate in all; the blocks of the four candidates alternate, so a noisy neighbour slows them alike).",
+        "",
+        *table(["model", "training window-steps/s"], [[k, num(v)] for k, v in r["training"].items()]),
+        "",
+        f"Training: batch {args['batch']} × seq {args['seq_len']} on windows of `{args['dataset']}`, "
+        f"{args['train_steps']} timed steps, {r['training_threads']} threads.",
+    ]
+    return out
+
+
+@renders("world_model_compare")
+def _world_model_compare(r: dict, args: dict) -> list[str]:
+    models = r["models"]
+
+    def pair(m, key):
+        s, u = models[m]["seen"].get(key), models[m]["unseen"].get(key)
+        return "—" if s is None else f"{s:.5f} / {u:.5f}"
+
+    rows = [
+        [
+            m,
+            num(x["train_s"]),
+            f"{x['seen']['depth_mse']:.5f}",
+            f"{x['unseen']['depth_mse']:.5f}",
+            pair(m, "openloop_mse@8"),
+            pair(m, "openloop_mse@16"),
+        ]
+        for m, x in models.items()
+    ]
+    temporal = [m for m in models if "copy_last_mse@8" in models[m]["seen"]]
+    if temporal:
+        rows.append(
+            ["copy last context frame", "", "", "", pair(temporal[0], "copy_last_mse@8"), pair(temporal[0], "copy_last_mse@16")]
+        )
+    out = table(
+        [
+            "model",
+            "training s",
+            "depth MSE seen",
+            "depth MSE unseen",
+            "open-loop @8 seen / unseen",
+            "open-loop @16 seen / unseen",
+        ],
+        rows,
+    )
+    ds = r["datasets"]
+    out += [
+        "",
+        f"{args['steps']} Adam steps, batch {args['batch']} × {args['seq_len']}, latent {args['latent_dim']}; metrics on "
+        f"{args['windows']} windows. Seen: `{ds['seen']['path']}` ({num(ds['seen']['frames'])} frames, held-out episodes); "
+        f"unseen: `{ds['unseen']['path']}` ({num(ds['unseen']['frames'])} frames). Depth in units of the far clip.",
+    ]
+    koop = {m: {k: v for k, v in x["seen"].items() if k.startswith("koopman_mse@")} for m, x in models.items()}
+    for m, ks in koop.items():
+        if ks:
+            out.append(
+                f"Koopman k-step error ({m}, seen, normalised proprioception): "
+                + ", ".join(f"{v:.2f} at k = {k.split('@')[1]}" for k, v in ks.items())
+                + "."
+            )
+    return out
+
+
+@renders("inspect_speed")
+def _inspect_speed(r: dict, args: dict) -> list[str]:
+    rows = [[k, f"{x['wall_s']:.2f}", f"{x['inner_s']:.2f}" if x["inner_s"] is not None else "—"] for k, x in r["runs"].items()]
+    out = table(["frame cache", "s wall (process start to exit)", "s inside the command"], rows)
+    cold = r["runs"]["cold"]["wall_s"]
+    return out + [
+        "",
+        f"Episode: {num(r['steps'])} steps, `{r['collect_command']}`; pretrained {args['pretrain_steps']} steps; "
+        f"`{r['inspect_command']}`; recording {r['recording_mb']:.1f} MB, `rerun rrd verify` "
+        f"{'ok' if r['rrd_verify_ok'] else 'FAILED'}.",
+        f"Target ≤ {r['target_s']:g} s (cold cache, wall): **{verdict(cold, r['target_s'], at_least=False)} ({cold:.1f} s)**.",
+    ]
+
+
+@renders("mcap_import_speed")
+def _mcap_import_speed(r: dict, args: dict) -> list[str]:
+    out = table(
+        ["stage", "s", "× real time"],
+        [
+            ["convert only (decode + resample)", f"{r['convert_s']:.2f}", f"{r['convert_rt']:.1f}×"],
+            ["import end to end (+ LeRobot writer)", f"{r['import_s']:.2f}", f"{r['import_rt']:.1f}×"],
+        ],
+    )
+    msgs = ", ".join(f"{k} {r['rates_hz'][k]} Hz ({num(n)} msgs)" for k, n in r["messages"].items())
+    w, h = r["depth_size"]
+    return out + [
+        "",
+        f"Log: {r['log_s']:g} s, {msgs}, depth {w}×{h} 16UC1; {r['log_mb']:.1f} MB, written in {r['log_write_s']:.1f} s. "
+        f"Imported {r['episodes']} episode(s), {num(r['frames'])} frames at 50 Hz. Importing lerobot "
+        f"({r['lerobot_import_s']:.2f} s, once per process) is not counted.",
+        f"Target ≥ {r['target_import_rt']:g}× real time end to end: "
+        f"**{verdict(r['import_rt'], r['target_import_rt'])} ({r['import_rt']:.1f}×)**.",
+    ]
+
+
+#: Libraries named in each benchmark's provenance line (all recorded ones stay in the JSON).
+LIBS = {
+    "sim_speed": ("mujoco", "onnxruntime"),
+    "teacher_eval": ("mujoco", "onnxruntime"),
+    "collect_speed": ("mujoco", "onnxruntime", "lerobot", "datasets"),
+    "sampler_speed": ("lerobot", "datasets", "numpy"),
+    "world_model_speed": ("torch", "onnxruntime"),
+    "world_model_compare": ("torch",),
+    "inspect_speed": ("torch", "rerun-sdk", "lerobot"),
+    "mcap_import_speed": ("mcap", "mcap-ros2-support", "lerobot"),
+}
+
+
+# ------------------------------------------------------------------ regions
+def render(rec: dict, stem: str, source: str | None = None) -> str:
+    """The text of one generated region for one results record (``source``: where it was read)."""
+    source = source or f"benchmarks/results/{stem}.json"
+    name = rec.get("benchmark")
+    if name not in RENDERERS:
+        raise ReportError(f"results/{stem}.json: no renderer for benchmark {name!r} (known: {', '.join(RENDERERS)})")
+    try:
+        lines = RENDERERS[name](rec["results"], rec.get("args", {}))
+        return "\n".join([*lines, "", provenance(rec, source, LIBS.get(name, ()))])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ReportError(f"results/{stem}.json does not have what the {name} renderer reads: {e!r}") from e
+
+
+def check_markers(text: str) -> None:
+    """Markers must pair up, one region per stem, none nested."""
+    open_stem, seen = None, set()
+    for m in MARKER.finditer(text):
+        tag = m.group(1)
+        if tag == "/generated":
+            if open_stem is None:
+                raise ReportError(f"'<!-- /generated -->' without an opening marker at offset {m.start()}")
+            open_stem = None
+        else:
+            if open_stem is not None:
+                raise ReportError(f"region {open_stem!r} is not closed before {tag!r}")
+            open_stem = tag.split(":", 1)[1]
+            if open_stem in seen:
+                raise ReportError(f"two regions named {open_stem!r}")
+            seen.add(open_stem)
+    if open_stem is not None:
+        raise ReportError(f"region {open_stem!r} is not closed")
+
+
+def _shown(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(BENCH_DIR.parent))
+    except ValueError:
+        return str(path)
+
+
+def regenerate(text: str, results_dir: Path) -> tuple[str, list[str], list[str]]:
+    """(new text, stems rendered, stems skipped for want of JSON)."""
+    check_markers(text)
+    done, skipped = [], []
+
+    def sub(m: re.Match) -> str:
+        stem = m.group("stem")
+        path = results_dir / f"{stem}.json"
+        if not path.exists():
+            skipped.append(stem)
+            return m.group(0)
+        try:
+            rec = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ReportError(f"{path}: not valid JSON ({e})") from e
+        done.append(stem)
+        return f"<!-- generated:{stem} -->\n{render(rec, stem, _shown(path))}\n<!-- /generated -->"
+
+    new = REGION.sub(sub, text)
+    orphans = sorted(p.stem for p in results_dir.glob("*.json") if p.stem not in done)
+    if orphans:
+        raise ReportError(
+            f"results without a region in the report: {', '.join(orphans)} "
+            "(add '<!-- generated:STEM -->' ... '<!-- /generated -->' where it belongs)"
+        )
+    return new, done, skipped
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--check", action="store_true", help="change nothing; exit 1 if the report is out of date")
+    ap.add_argument("--report", type=Path, default=BENCH_DIR / "RESULTS.md")
+    ap.add_argument("--results-dir", type=Path, default=BENCH_DIR / "results")
+    args = ap.parse_args(argv)
+    text = args.report.read_text()
+    try:
+        new, done, skipped = regenerate(text, args.results_dir)
+    except ReportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for stem in skipped:
+        print(f"skipped {stem}: no {args.results_dir.name}/{stem}.json yet (its region is kept as written)")
+    if new == text:
+        print(f"{args.report.name} is up to date ({len(done)} generated region(s))")
+        return 0
+    if args.check:
+        diff = difflib.unified_diff(text.splitlines(), new.splitlines(), str(args.report), "generated", lineterm="")
+        print("\n".join(diff))
+        print(f"error: {args.report.name} differs from its results; run: python benchmarks/report.py", file=sys.stderr)
+        return 1
+    args.report.write_text(new)
+    print(f"rewrote {len(done)} region(s) of {args.report.name}: {', '.join(done)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""What a dwmp dataset must look like, and the checks that refuse one of another schema.
+
+The features themselves are defined in :mod:`dwmp_data.features`; this module compares a
+dataset's ``meta/info.json`` against them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from dwmp_data.errors import DatasetError
+from dwmp_data.features import DEPTH_KEY, EPISODE_KEYS, LEROBOT_COLUMNS, dataset_features
+from dwmp_data.spec import CONTROL_HZ, DEPTH_SHAPE
+
+ROBOT_TYPE = "unitree_g1_29dof"
+
+
+def dataset_dir(root: Path | str, repo_id: str) -> Path:
+    if repo_id.count("/") != 1 or any(not p or p in (".", "..") for p in repo_id.split("/")):
+        raise DatasetError(f"repo id must look like 'owner/name', got {repo_id!r}")
+    return Path(root) / repo_id
+
+
+def _schema_signature(features: dict) -> dict:
+    """What must match for episodes to be appended: names, dtypes, shapes, slot labels."""
+    keep = {}
+    for k, v in features.items():
+        if k in LEROBOT_COLUMNS:
+            continue
+        keep[k] = {"dtype": v["dtype"], "shape": list(v["shape"]), "names": v.get("names")}
+    return keep
+
+
+def read_info(path: Path) -> dict:
+    info_path = Path(path) / "meta" / "info.json"
+    if not info_path.exists():
+        raise DatasetError(f"{path} is not a LeRobot dataset (no meta/info.json)")
+    try:
+        return json.loads(info_path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{info_path} is corrupt ({e})") from e
+
+
+def check_schema(path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE) -> None:
+    """Raise DatasetError listing the differences if ``path`` is not a dwmp dataset of this schema."""
+    info = read_info(path)
+    have, want = _schema_signature(info.get("features", {})), _schema_signature(dataset_features(depth_shape))
+    if info.get("fps") != CONTROL_HZ:
+        raise DatasetError(f"{path} is recorded at {info.get('fps')} fps, dwmp writes {CONTROL_HZ}")
+    diffs = [k for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k)]
+    if diffs:
+        detail = "; ".join(f"{k}: have {have.get(k, 'missing')}, want {want.get(k, 'missing')}" for k in diffs[:3])
+        raise DatasetError(
+            f"{path} has a different schema ({len(diffs)} feature(s) differ: {detail}). "
+            "Use another --root/--repo-id; nothing was changed."
+        )
+
+
+def depth_shape_of(info: dict) -> tuple[int, int] | None:
+    """(H, W) of a dataset's depth feature, or None when it has none."""
+    feat = info.get("features", {}).get(DEPTH_KEY)
+    return (int(feat["shape"][0]), int(feat["shape"][1])) if feat else None
+
+
+def check_features(path: Path, keys: tuple[str, ...] = EPISODE_KEYS, depth_shape: tuple[int, int] | None = None) -> None:
+    """Raise DatasetError if ``path`` lacks one of ``keys`` or stores one in another layout (dtype,
+    shape, slot names) than this dwmp's wire format. ``depth_shape`` None accepts any depth size."""
+    info = read_info(path)
+    feats = info.get("features", {})
+    missing = [k for k in keys if k not in feats]
+    if missing:
+        raise DatasetError(f"{path} lacks the feature(s) {missing}; it has {sorted(feats)}")
+    have = _schema_signature({k: feats[k] for k in keys})
+    want = _schema_signature(dataset_features(depth_shape or depth_shape_of(info) or DEPTH_SHAPE))
+    diffs = [k for k in keys if have[k] != want[k]]
+    if diffs:
+        k = diffs[0]
+        raise DatasetError(
+            f"{path} stores {', '.join(diffs)} in another wire format than this dwmp ({k}: have {have[k]}, want {want[k]})"
+        )
