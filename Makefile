@@ -34,6 +34,7 @@ assets: install
 
 DEMO_DATASET := datasets/local/demo_teacher
 DEMO_RUN := runs/demo_wm
+DEMO_STUDENT := runs/demo_student
 
 demo: assets
 	$(BIN)/dwmp eval --policy teacher --scenes ceil,bar,narrow,mbar,mceilbar --split seen --episodes 3 --seed 0 --json out/demo/eval_seen.json
@@ -46,6 +47,12 @@ demo: assets
 	  --val-every 150 --ckpt-every 50 --val-windows 16 $$( [ -f $(DEMO_RUN)/last.pt ] && echo --resume )
 	$(BIN)/dwmp eval-wm --checkpoint $(DEMO_RUN) --dataset $(DEMO_DATASET) --windows 32 --json out/demo/eval_wm.json
 	$(BIN)/dwmp inspect episode --dataset $(DEMO_DATASET) --episode 0 --checkpoint $(DEMO_RUN) --save out/demo/inspect_episode0.rrd
+	$(BIN)/dwmp finetune-student --teacher-dataset $(DEMO_DATASET) --world-model $(DEMO_RUN) --out $(DEMO_STUDENT) \
+	  --iterations 2 --episodes-per-iter 4 --envs 4 --policy-steps 20 --wm-steps 5 --eval-every 2 --eval-episodes 1 \
+	  --max-episode-s 10 $$( [ -f $(DEMO_STUDENT)/last.pt ] && echo --resume )
+	$(BIN)/dwmp eval --policy student:$(DEMO_STUDENT) --scenes ceil,bar,narrow,mbar,mceilbar --split unseen --episodes 1 \
+	  --seed 0 --json out/demo/eval_student.json
+	$(BIN)/dwmp export-onnx --student $(DEMO_STUDENT) --out out/demo/student.onnx
 	@echo "open the inspection with: $(BIN)/rerun out/demo/inspect_episode0.rrd   (or: dwmp inspect episode ... --serve)"
 
 lint: install
@@ -66,4 +73,4 @@ bench: assets
 	$(BIN)/python benchmarks/report.py   # RESULTS.md tables from benchmarks/results/*.json
 
 clean:
-	rm -rf $(VENV) .pytest_cache out runs/demo_wm
+	rm -rf $(VENV) .pytest_cache out runs/demo_wm runs/demo_student

@@ -281,6 +281,48 @@ def _mcap_import_speed(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("student_rollout_speed")
+def _student_rollout_speed(r: dict, args: dict) -> list[str]:
+    rt = r["rates"]
+    out = table(
+        ["loop", "env-steps/s", "/ sim only"],
+        [
+            ["sim only (the student's joint targets replayed, no network)", num(rt["sim_only"]), "1.00"],
+            ["student in the loop (encoders + policy, one batched call per step)", num(rt["student"]), f"{r['ratio']:.2f}"],
+            [
+                "student + teacher labels (DAgger, as finetune-student rolls out)",
+                num(rt["student_labelled"]),
+                f"{r['ratio_labelled']:.2f}",
+            ],
+        ],
+    )
+    return out + [
+        "",
+        f"{r['episodes']} episodes, {num(r['env_steps'])} env-steps, {r['envs']} lockstep envs on {r['threads']} threads; "
+        f"student: {r['representation']}, {r['student']}.",
+        f"Target ≥ {r['target_ratio']:g}× the sim-only loop: **{verdict(r['ratio'], r['target_ratio'])} ({r['ratio']:.2f})**.",
+    ]
+
+
+@renders("student_eval")
+def _student_eval(r: dict, args: dict) -> list[str]:
+    fams = r["families"]
+    rows = []
+    for name, t in r["rows"].items():
+        for split in ("seen", "unseen"):
+            cells = [f"**{t[split][f]['clean_success']:.2f}** / {t[split][f]['success']:.2f}" for f in fams]
+            rows.append([name, split, *cells])
+    for name, vals in r["paper"].items():
+        rows.append([f"paper: {name}", "—", *[f"{v:.2f}" for v in vals]])
+    out = table(["policy", "split", *fams], rows)
+    who = "; ".join(f"{k}: {v}" for k, v in r["policies"].items())
+    return out + [
+        "",
+        f"Cells: **clean success** (no obstacle contact: the paper's metric) / success with contacts allowed; "
+        f"{r['episodes']} episodes per family and split, the same scenes for every policy. Policies: {who}.",
+    ]
+
+
 #: Libraries named in each benchmark's provenance line (all recorded ones stay in the JSON).
 LIBS = {
     "sim_speed": ("mujoco", "onnxruntime"),
@@ -291,6 +333,8 @@ LIBS = {
     "world_model_compare": ("torch",),
     "inspect_speed": ("torch", "rerun-sdk", "lerobot"),
     "mcap_import_speed": ("mcap", "mcap-ros2-support", "lerobot"),
+    "student_rollout_speed": ("mujoco", "torch", "onnxruntime"),
+    "student_eval": ("mujoco", "torch", "onnxruntime"),
 }
 
 

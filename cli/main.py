@@ -12,6 +12,7 @@ from cli.inspect_cmd import app as inspect_app
 from cli.mcap_cmd import export_mcap_command, import_mcap_command
 from cli.pretrain_cmd import eval_wm_command, pretrain_command
 from cli.scene_cmd import scene_command
+from cli.student_cmd import export_onnx_command, finetune_student_command
 
 app = typer.Typer(
     name="dwmp",
@@ -28,6 +29,8 @@ app.command("import-mcap")(import_mcap_command)
 app.command("export-mcap")(export_mcap_command)
 app.command("pretrain")(pretrain_command)
 app.command("eval-wm")(eval_wm_command)
+app.command("finetune-student")(finetune_student_command)
+app.command("export-onnx")(export_onnx_command)
 app.add_typer(dataset_app, name="dataset")
 app.add_typer(inspect_app, name="inspect")
 

@@ -1,5 +1,9 @@
 """Resolve a ``--policy`` spec to a picklable factory of :class:`dwmp_data.policy.Policy`.
 
+One registry for ``dwmp eval`` and ``dwmp collect``:
+- ``teacher[:<walking policy>]`` — the privileged teacher (``fastsac`` by default, or ``ppo``);
+- ``student:<RUN_DIR>[@last]`` — a ``dwmp finetune-student`` run (its best checkpoint, or the last).
+
 A factory (not an instance) because collection builds the policy inside each worker process.
 """
 
@@ -7,24 +11,54 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from pathlib import Path
 
 from dwmp_data.assets import POLICIES
-from dwmp_data.errors import UsageError
+from dwmp_data.errors import MissingError, UsageError
 from dwmp_data.policy import Policy
 from dwmp_data.teachers.exploration import parse_levels
 from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
 
-POLICY_KINDS = ("teacher",)
+POLICY_KINDS = ("teacher", "student")
+DEFAULT_WALKING = "fastsac"
+
+
+def walking_policy_of(spec: str) -> str:
+    """The walking policy of a ``teacher[:<walking policy>]`` spec."""
+    kind, _, arg = spec.partition(":")
+    if kind != "teacher":
+        raise UsageError(f"expected a teacher spec ('teacher' or 'teacher:<walking policy>'), got {spec!r}")
+    walking = arg or DEFAULT_WALKING
+    if walking not in POLICIES:
+        raise UsageError(f"unknown walking policy {walking!r} in {spec!r}; choose from {', '.join(sorted(POLICIES))}")
+    return walking
+
+
+def _student(run: str, which: str) -> Policy:
+    from dwmp_models.student import StudentPolicy, load_student
+
+    student, norm, _ = load_student(run, which)
+    return StudentPolicy(student, norm)
 
 
 def policy_factory(spec: str, exploration: str = "0") -> Callable[[], Policy]:
     kind, _, arg = spec.partition(":")
     if kind not in POLICY_KINDS:
-        raise UsageError(f"unknown policy {spec!r}; expected one of {', '.join(POLICY_KINDS)} (e.g. 'teacher' or 'teacher:ppo')")
-    walking = arg or "fastsac"
-    if walking not in POLICIES:
-        raise UsageError(f"unknown walking policy {walking!r} in {spec!r}; choose from {', '.join(sorted(POLICIES))}")
-    return functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking), parse_levels(exploration))
+        raise UsageError(
+            f"unknown policy {spec!r}; expected one of {', '.join(POLICY_KINDS)} (e.g. 'teacher', 'teacher:ppo', 'student:runs/student_dwmp')"
+        )
+    if kind == "student":
+        run, _, which = arg.partition("@")
+        if not run:
+            raise UsageError(f"{spec!r}: name the run, e.g. 'student:runs/student_dwmp' (or '...@last')")
+        if not Path(run).exists():
+            raise MissingError(f"{spec!r}: {run} does not exist (train a student with `dwmp finetune-student --out {run}`)")
+        if which not in ("", "best", "last"):
+            raise UsageError(f"{spec!r}: the checkpoint is @best or @last, got @{which}")
+        if exploration not in ("0", ""):
+            raise UsageError("exploration levels perturb the teacher; a student policy takes --exploration 0")
+        return functools.partial(_student, run, which or "best")
+    return functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking_policy_of(spec)), parse_levels(exploration))
 
 
 def make_policy(spec: str, exploration: str = "0") -> Policy:

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 from dwmp_data.episodes import PHASES, EpisodeData, EpisodeMeta, EpisodeRecorder
 from dwmp_data.errors import DatasetError, MissingError, UsageError
 from dwmp_data.policy import Policy
-from dwmp_data.rollout import run_episode
+from dwmp_data.rollout import EpisodeResult, run_episode
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
-from dwmp_data.sim.scenes import check_split, make_scene, parse_families
+from dwmp_data.sim.scenes import SceneRecord, check_split, make_scene, parse_families
 
 
 @dataclass(frozen=True)
@@ -60,13 +60,13 @@ class CollectPlan:
         return [self.item(i) for i in range(start, stop)]
 
 
-def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> EpisodeData:
-    """One plan item -> one recorded episode."""
-    scene = make_scene(item.family, item.split, item.seed, item.difficulty)
-    rec = EpisodeRecorder()
-    res = run_episode(env, policy, scene, item.seed, on_step=rec)
-    level = getattr(policy, "exploration", None)
-    meta = EpisodeMeta(
+def item_scene(item: PlanItem) -> SceneRecord:
+    return make_scene(item.family, item.split, item.seed, item.difficulty)
+
+
+def episode_meta(item: PlanItem, scene: SceneRecord, res: EpisodeResult, policy_id: str, phase: str) -> EpisodeMeta:
+    """The metadata of plan item ``item``'s episode (also ``vec_rollout``'s)."""
+    return EpisodeMeta(
         plan_index=item.index,
         family=item.family,
         split=item.split,
@@ -75,13 +75,20 @@ def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> 
         scene=scene.to_json(),
         outcome=res.outcome,
         length=res.steps,
-        policy_id=policy.policy_id,
+        policy_id=policy_id,
         phase=phase,
-        exploration=-1 if level is None else int(level),
+        exploration=-1 if res.exploration is None else int(res.exploration),
         contact_steps=res.contact_steps,
         episode_return=res.episode_return,
     )
-    return rec.finish(meta)
+
+
+def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> EpisodeData:
+    """One plan item -> one recorded episode."""
+    scene = item_scene(item)
+    rec = EpisodeRecorder()
+    res = run_episode(env, policy, scene, item.seed, on_step=rec)
+    return rec.finish(episode_meta(item, scene, res, policy.policy_id, phase))
 
 
 # ------------------------------------------------------------------ worker processes

@@ -128,7 +128,7 @@ def validate(path: Path, max_problems: int = 50) -> list[str]:
             bad(f"{f.relative_to(path)}: unreadable parquet ({type(e).__name__}: {str(e)[:120]})")
             continue
         total += t.num_rows
-        for k in FLOAT_KEYS:
+        for k in (k for k in FLOAT_KEYS if k in info["features"]):  # an optional column only where the schema has it
             vals = column_numpy(t.column(k))
             n_bad = int((~np.isfinite(vals)).sum())
             if n_bad:

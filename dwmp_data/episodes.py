@@ -65,6 +65,9 @@ class EpisodeData:
     success: np.ndarray  # (T,) bool
     privileged: np.ndarray  # (T, PRIVILEGED.size) float32
     meta: EpisodeMeta
+    #: (T, ACTION.size) float32: the privileged teacher's label for each step's state (student
+    #: episodes, DAgger); ``action`` is what was executed. None when unlabelled.
+    teacher_action: np.ndarray | None = None
 
     def __post_init__(self):
         T = len(self.state)
@@ -74,6 +77,9 @@ class EpisodeData:
         assert self.reward.shape == self.done.shape == self.success.shape == (T,)
         assert self.privileged.shape == (T, PRIVILEGED.size)
         assert self.meta.length == T and T > 0
+        if self.teacher_action is not None:
+            ta = self.teacher_action
+            assert ta.shape == (T, ACTION.size) and ta.dtype == np.float32, (ta.shape, ta.dtype)
 
     def __len__(self) -> int:
         return len(self.state)
@@ -81,18 +87,27 @@ class EpisodeData:
 
 @dataclass
 class EpisodeRecorder:
-    """Collects one episode step by step (``rollout.run_episode``'s ``on_step`` hook)."""
+    """Collects one episode step by step (``rollout.run_episode``'s ``on_step`` hook). A
+    ``labelled`` recorder takes the teacher's label (``teacher_action``) with every step, another none."""
 
     rows: dict[str, list] = field(
         default_factory=lambda: {
-            k: [] for k in ("state", "target", "depth_mm", "action", "reward", "done", "success", "privileged")
+            k: [] for k in ("state", "target", "depth_mm", "action", "reward", "done", "success", "privileged", "teacher_action")
         }
     )
     _last_depth: np.ndarray | None = None
     _last_depth_mm: np.ndarray | None = None
+    labelled: bool = False
 
-    def __call__(self, obs: Observation, action: np.ndarray, reward: float, info: StepInfo) -> None:
+    def __call__(
+        self, obs: Observation, action: np.ndarray, reward: float, info: StepInfo, teacher_action: np.ndarray | None = None
+    ) -> None:
+        assert (teacher_action is not None) == self.labelled, "a labelled recorder takes a label with every step, else none"
         r = self.rows
+        if teacher_action is not None:
+            teacher_action = np.asarray(teacher_action, np.float32)
+            assert teacher_action.shape == (ACTION.size,), teacher_action.shape
+            r["teacher_action"].append(teacher_action)
         r["state"].append(obs.state)
         r["target"].append(obs.target)
         if obs.depth is not self._last_depth:  # depth is held between camera frames: convert once
@@ -116,4 +131,5 @@ class EpisodeRecorder:
             success=np.asarray(r["success"], bool),
             privileged=np.stack(r["privileged"]).astype(np.float32),
             meta=meta,
+            teacher_action=np.stack(r["teacher_action"]) if self.labelled else None,
         )

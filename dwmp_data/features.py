@@ -86,14 +86,23 @@ FEATURES: tuple[Feature, ...] = (
     Feature(DONE_KEY, "done", "bool"),
     Feature(SUCCESS_KEY, "success", "bool"),
 )
-FEATURE: dict[str, Feature] = {f.key: f for f in FEATURES}
+
+TEACHER_ACTION_KEY = ACTION_KEY + ".teacher"
+#: Student datasets only: the privileged teacher's label for each executed step (DAgger), beside
+#: ``action``, the joint targets the student executed. Written after ``action``.
+TEACHER_ACTION = Feature(TEACHER_ACTION_KEY, "teacher_action", "float32", ACTION)
+#: Columns a dataset may or may not have; which ones it has is its schema (a student dataset
+#: resumes as a student dataset).
+OPTIONAL_FEATURES: tuple[Feature, ...] = (TEACHER_ACTION,)
+FEATURE: dict[str, Feature] = {f.key: f for f in FEATURES + OPTIONAL_FEATURES}
 
 #: The features one episode is read with (``sampler.read_dataset_episode``): all of them.
 EPISODE_KEYS: tuple[str, ...] = tuple(f.key for f in FEATURES)
-#: What the frame cache decodes column by column (depth images are decoded separately).
-NUMERIC_KEYS: tuple[str, ...] = tuple(f.key for f in FEATURES if f.dtype != "image")
-#: What validation checks for NaN / inf.
-FLOAT_KEYS: tuple[str, ...] = tuple(f.key for f in FEATURES if f.dtype == "float32")
+#: What the frame cache decodes column by column, those of them a dataset has (depth images are
+#: decoded separately).
+NUMERIC_KEYS: tuple[str, ...] = tuple(f.key for f in FEATURES + OPTIONAL_FEATURES if f.dtype != "image")
+#: What validation checks for NaN / inf, those of them a dataset has.
+FLOAT_KEYS: tuple[str, ...] = tuple(f.key for f in FEATURES + OPTIONAL_FEATURES if f.dtype == "float32")
 #: What the world models read (``dwmp_models.batch.WINDOW_KEYS``).
 MODEL_KEYS: tuple[str, ...] = tuple(f.key for f in FEATURES if f.model_input)
 
@@ -113,9 +122,23 @@ META_COLUMNS: dict[str, tuple[str, str]] = {
 }
 
 
-def dataset_features(depth_shape: tuple[int, int] = DEPTH_SHAPE) -> dict:
-    """The LeRobot feature spec of a dwmp dataset: :data:`FEATURES`, then :data:`META_COLUMNS`."""
-    feats = {f.key: f.spec(depth_shape) for f in FEATURES}
+def dataset_columns(teacher_action: bool = False) -> tuple[Feature, ...]:
+    """The per-frame columns of a dataset, in order: :data:`FEATURES`, with ``action.teacher`` after
+    ``action`` in a student dataset that stores the teacher's labels."""
+    if not teacher_action:
+        return FEATURES
+    at = [f.key for f in FEATURES].index(ACTION_KEY) + 1
+    return FEATURES[:at] + (TEACHER_ACTION,) + FEATURES[at:]
+
+
+def has_teacher_action(features: dict) -> bool:
+    """Whether a dataset's ``features`` (``info.json``) include the teacher's labels."""
+    return TEACHER_ACTION_KEY in features
+
+
+def dataset_features(depth_shape: tuple[int, int] = DEPTH_SHAPE, teacher_action: bool = False) -> dict:
+    """The LeRobot feature spec of a dwmp dataset: :func:`dataset_columns`, then :data:`META_COLUMNS`."""
+    feats = {f.key: f.spec(depth_shape) for f in dataset_columns(teacher_action)}
     for name, (dtype, _) in META_COLUMNS.items():
         feats[name] = {"dtype": dtype, "shape": (1,), "names": None}
     return feats

@@ -27,6 +27,12 @@ class EpisodeResult:
     def touched(self) -> bool:
         return self.contact_steps > 0
 
+    @classmethod
+    def of(cls, meta) -> EpisodeResult:
+        """The result recorded in an episode's :class:`~dwmp_data.episodes.EpisodeMeta`."""
+        level = None if meta.exploration < 0 else meta.exploration
+        return cls(meta.family, meta.split, meta.seed, meta.outcome, meta.length, meta.contact_steps, meta.episode_return, level)
+
 
 def run_episode(env: G1ObstacleEnv, policy: Policy, scene: SceneRecord, seed: int, on_step=None) -> EpisodeResult:
     obs = env.reset(scene, seed=seed)

@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 from dwmp_data.assets import dwmp_home
 from dwmp_data.episodes import EpisodeData, EpisodeMeta
 from dwmp_data.errors import DatasetError, UsageError
-from dwmp_data.features import DEPTH_KEY, FEATURES, MODEL_KEYS, NUMERIC_KEYS
+from dwmp_data.features import DEPTH_KEY, EPISODE_KEYS, FEATURES, MODEL_KEYS, NUMERIC_KEYS, TEACHER_ACTION, has_teacher_action
 from dwmp_data.lerobot_io import check_features, column_numpy, data_files, episode_meta_of, episode_table, read_info
 
 CACHE_VERSION = 1
@@ -144,8 +144,10 @@ def read_dataset_episode(path: Path | str, episode: int, cache_dir: Path | None 
 
     Raises DatasetError (before decoding anything) when the dataset lacks a feature an episode
     is read with or stores one in another wire format, and names the valid range for a bad index.
+    A student dataset's teacher labels (``action.teacher``) come back as ``teacher_action``.
     """
-    check_features(Path(path))
+    labelled = has_teacher_action(read_info(Path(path)).get("features", {}))
+    check_features(Path(path), EPISODE_KEYS + ((TEACHER_ACTION.key,) if labelled else ()))
     store = FrameStore.open(path, Path(cache_dir) if cache_dir else None, log=log)
     rows = {r["episode_index"]: r for r in store.episodes}
     if episode not in rows:
@@ -154,7 +156,7 @@ def read_dataset_episode(path: Path | str, episode: int, cache_dir: Path | None 
     row = rows[episode]
     sl = slice(row["from"], row["to"])
     # copies: writable, and independent of the cache's memory maps
-    arrays = {f.field: f.from_store(store.arrays[f.key][sl]) for f in FEATURES}
+    arrays = {f.field: f.from_store(store.arrays[f.key][sl]) for f in FEATURES + ((TEACHER_ACTION,) if labelled else ())}
     reward = arrays["reward"]
     meta = EpisodeMeta(
         **{

@@ -56,20 +56,27 @@ def save_checkpoint(path: Path, payload: dict) -> None:
     tmp.replace(path)
 
 
-def load_checkpoint(path: Path | str) -> dict:
+def read_checkpoint(path: Path | str, fmt: str, what: str, hint: str) -> dict:
+    """The payload of a checkpoint file of format ``fmt``; CheckpointError (``what`` it should be,
+    ``hint`` how to make one) when it is missing, damaged or of another kind."""
     f = checkpoint_file(path)
     if not f.exists():
-        raise CheckpointError(f"no checkpoint at {f} (train one with `dwmp pretrain --out {Path(path)}`)")
+        raise CheckpointError(f"no checkpoint at {f} ({hint})")
     try:
         ck = torch.load(f, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError) as e:
         raise CheckpointError(
             f"{f} is damaged or not a checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
         ) from None
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(
-            f"{f} is not a dwmp world-model checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})"
-        )
+    if not isinstance(ck, dict) or ck.get("format") != fmt:
+        found = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
+        raise CheckpointError(f"{f} is not a {what} (format {found!r}, expected {fmt!r})")
+    return ck
+
+
+def load_checkpoint(path: Path | str) -> dict:
+    f = checkpoint_file(path)
+    ck = read_checkpoint(f, FORMAT, "dwmp world-model checkpoint", f"train one with `dwmp pretrain --out {Path(path)}`")
     cfg = WorldModelConfig.from_dict(ck["model_config"])
     if ck.get("wire") != wire_signature(cfg.depth_shape):
         raise CheckpointError(

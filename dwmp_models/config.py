@@ -179,3 +179,74 @@ class EvalConfig:
     @property
     def seq_len(self) -> int:
         return self.context + self.horizon
+
+
+# ---------------------------------------------------------------- Phase 2: the student
+REPRESENTATIONS = ("dwmp", "dwmp-nokoopman", "dreamer", "vae", "raw")
+#: The world-model kind each representation reads its features from (raw: none, trained end to end).
+REPRESENTATION_MODEL = {"dwmp": "dwmp", "dwmp-nokoopman": "dwmp", "dreamer": "dreamer", "vae": "vae", "raw": None}
+
+
+@dataclass(frozen=True)
+class StudentConfig:
+    """The student network: a representation x_t of non-privileged observations and a Gaussian MLP head."""
+
+    representation: str = setting(
+        "dwmp",
+        "Policy input: dwmp ([z_prop, z_vis], Eq. policy_input) | dwmp-nokoopman (raw proprioception + z_vis) | "
+        "dreamer | vae (the baselines' features) | raw (proprioception + a conv depth encoder trained end to end).",
+    )
+    hidden: int = setting(256, "Width of the policy MLP.", min=8)
+    layers: int = setting(2, "Hidden layers of the policy MLP.", min=1)
+    min_std: float = setting(0.05, "Floor of the policy's std (normalised action units).", min=1e-4)
+    raw_embed: int = setting(64, "raw: size of the depth embedding beside proprioception.", min=1)
+
+    def __post_init__(self):
+        check_settings(self)
+        check_choice(self.representation, REPRESENTATIONS, "representation")
+
+    @property
+    def model_kind(self) -> str | None:
+        return REPRESENTATION_MODEL[self.representation]
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Algorithm 1's loop: rollouts, world-model adaptation and policy updates per iteration."""
+
+    iterations: int = setting(200, "Iterations of Algorithm 1 (with --resume: continue up to this).", min=1)
+    episodes_per_iter: int = setting(16, "Student episodes rolled out per iteration (line 3).", min=1)
+    envs: int = setting(16, "Environments stepping in lockstep (one batched network call per control step).", min=1)
+    threads: int = setting(2, "Threads stepping the environments (mj_step releases the GIL).", min=1)
+    warmup: bool = setting(True, "Start from the pretrained world model (--no-warmup: random weights, Fig. 4's ablation).")
+    wm_steps: int = setting(20, "World-model (encoder) updates on D_student per iteration (line 5).", min=0)
+    policy_steps: int = setting(500, "Policy updates per iteration (line 6).", min=1)
+    policy_windows: int = setting(
+        512, "Windows encoded once per iteration for the policy updates (a world model's features change only in line 5).", min=1
+    )
+    batch: int = setting(32, "Windows per update.", min=1)
+    seq_len: int = setting(16, "Window length T; the first --burn-in steps only warm the recurrent state.", min=2)
+    burn_in: int = setting(8, "Steps of each window that carry the recurrent state but take no loss.", min=0)
+    teacher_share: float = setting(
+        0.5, "Share of each policy batch drawn from D_teacher (the rest: relabelled D_student).", min=0.0, max=1.0
+    )
+    lambda_bc: float = setting(
+        1.0, "lambda_bc: weight of the teacher-action negative log-likelihood (Eq. student_loss).", min=0.0
+    )
+    lr: float = setting(3e-4, "Adam learning rate of the policy (and of the raw representation's encoder).", min=0.0)
+    wm_lr: float = setting(1e-4, "Adam learning rate of the world model's encoders on D_student.", min=0.0)
+    grad_clip: float = setting(100.0, "Clip gradient norms at this.", min=0.0)
+    buffer_frames: int = setting(
+        200_000, "Capacity of the replay buffer D_student in frames (oldest episodes leave first).", min=1
+    )
+    max_episode_s: float = setting(30.0, "Episode time limit in seconds (training and evaluation).", min=0.1)
+    eval_every: int = setting(10, "Evaluate on every family, seen and unseen, every N iterations (and at the end).", min=1)
+    eval_episodes: int = setting(4, "Evaluation episodes per family and split.", min=1)
+    seed: int = setting(0, "Seed for weights, batches and the scene plan (same seed, same run).", min=0)
+    device: str = setting("cpu", "cpu | cuda (the networks; the simulation runs on the CPU).")
+
+    def __post_init__(self):
+        check_settings(self)
+        check_choice(self.device, DEVICES, "device")
+        if self.burn_in >= self.seq_len:
+            raise UsageError(f"--burn-in {self.burn_in} must be shorter than --seq-len {self.seq_len}")

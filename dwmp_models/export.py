@@ -7,6 +7,9 @@ Inputs: ``h`` (1, deter), ``s`` (1, stoch), ``z_prev`` (1, d_k; dwmp), ``prop`` 
 ``depth`` (1, H, W) in [0, 1], ``prev_action`` (1, A) normalised (dreamer). Outputs: ``x``, ``h``,
 ``s`` (and ``z_prev`` for dwmp). The per-frame VAE carries no state: its graph takes ``prop`` and
 ``depth`` only (inputs a model does not use are left out of the graph; feed by the returned names).
+
+The student's graph (:func:`export_student_onnx`) is the same step with the policy head after it:
+its first output is ``joint_targets`` (1, 29), the absolute PD targets of the policy's mean.
 """
 
 from __future__ import annotations
@@ -16,12 +19,15 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from dwmp_models.batch import ACTION_DIM, PROP_DIM
+from dwmp_data.spec import wire_signature
+from dwmp_models.batch import ACTION_DIM, NORM_CLIP, PROP_DIM, Normalizer
 from dwmp_models.world_model import WorldModel
 
 
 class _Step(nn.Module):
-    def __init__(self, model):
+    """One control step of a world model: (prop, depth, prev_action, *state) -> (x, *new state)."""
+
+    def __init__(self, model: WorldModel):
         super().__init__()
         self.model = model
         self.state_keys = list(model.initial_state(1))
@@ -31,18 +37,35 @@ class _Step(nn.Module):
         return (x, *[new[k] for k in self.state_keys])
 
 
+class _StudentStep(nn.Module):
+    """One control step of the student: (prop, depth, prev_action, *state) -> (joint targets, *new state);
+    the policy's mean, de-normalised inside the graph (clipped as :func:`student.to_joint_targets` does)."""
+
+    def __init__(self, student, norm: Normalizer):
+        super().__init__()
+        self.student = student
+        self.state_keys = list(student.representation.initial_state(1))
+        self.register_buffer("a_mean", torch.as_tensor(norm.action_mean, dtype=torch.float32))
+        self.register_buffer("a_std", torch.as_tensor(norm.action_std, dtype=torch.float32))
+
+    def forward(self, prop, depth, prev_action, *state):
+        x, new = self.student.representation.step(dict(zip(self.state_keys, state)), prop, depth, prev_action)
+        mean, _ = self.student.policy(x)
+        return (mean.clamp(-NORM_CLIP, NORM_CLIP) * self.a_std + self.a_mean, *[new[k] for k in self.state_keys])
+
+
 def example_inputs(model: WorldModel) -> dict[str, torch.Tensor]:
-    h, w = model.depth_shape
+    return _inputs(model.depth_shape, model.initial_state(1))
+
+
+def _inputs(depth_shape, state: dict) -> dict[str, torch.Tensor]:
+    h, w = depth_shape
     ins = {"prop": torch.zeros(1, PROP_DIM), "depth": torch.zeros(1, h, w), "prev_action": torch.zeros(1, ACTION_DIM)}
-    ins.update(model.initial_state(1))
+    ins.update(state)
     return ins
 
 
-def export_step_onnx(model: WorldModel, path: Path | str) -> list[str]:
-    """Write the fused encode step of ``model`` to ``path``; returns the graph's input names."""
-    model = model.eval()
-    step = _Step(model)
-    ins = example_inputs(model)
+def _export(step: nn.Module, ins: dict, out_name: str, path: Path | str, metadata: dict | None = None) -> list[str]:
     names = ["prop", "depth", "prev_action", *step.state_keys]
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(
@@ -50,13 +73,38 @@ def export_step_onnx(model: WorldModel, path: Path | str) -> list[str]:
         tuple(ins[n] for n in names),
         str(path),
         input_names=names,
-        output_names=["x", *[f"{k}_next" for k in step.state_keys]],
+        output_names=[out_name, *[f"{k}_next" for k in step.state_keys]],
         opset_version=17,
         dynamo=False,
     )
     import onnx
 
-    return [i.name for i in onnx.load(str(path)).graph.input]
+    graph = onnx.load(str(path))
+    if metadata:
+        for k, v in metadata.items():
+            graph.metadata_props.add(key=k, value=v)
+        onnx.save(graph, str(path))
+    return [i.name for i in graph.graph.input]
+
+
+def export_step_onnx(model: WorldModel, path: Path | str) -> list[str]:
+    """Write the fused encode step of ``model`` to ``path``; returns the graph's input names."""
+    model = model.eval()
+    return _export(_Step(model), example_inputs(model), "x", path)
+
+
+def export_student_onnx(student, norm: Normalizer, path: Path | str) -> list[str]:
+    """Write the student's step (encoders + policy) to ``path``; the normaliser the robot applies to
+    its inputs travels in the graph's metadata (``prop_mean``, ``prop_std``, ``action_mean``, ``action_std``
+    as JSON lists). Returns the graph's input names."""
+    import json
+
+    student = student.eval()
+    step = _StudentStep(student, norm)
+    ins = _inputs(student.depth_shape, student.representation.initial_state(1))
+    meta = {k: json.dumps(v) for k, v in norm.to_dict().items()}
+    meta.update(representation=student.cfg.representation, wire=wire_signature(tuple(student.depth_shape)))
+    return _export(step, ins, "joint_targets", path, meta)
 
 
 def onnx_session(path: Path | str, threads: int = 1):

@@ -203,7 +203,8 @@ def test_other_schema_is_refused(tmp_path, g1_assets):
     "extra,message",
     [
         (("--scenes", "ceil,lava"), "unknown scene family"),
-        (("--policy", "student"), "unknown policy"),
+        (("--policy", "oracle"), "unknown policy"),
+        (("--policy", "student"), "name the run"),
         (("--repo-id", "no-slash"), "owner/name"),
         (("--exploration", "5"), "exploration levels"),
     ],

@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 from dwmp_data.errors import DatasetError
-from dwmp_data.features import DEPTH_KEY, EPISODE_KEYS, LEROBOT_COLUMNS, dataset_features
+from dwmp_data.features import DEPTH_KEY, EPISODE_KEYS, LEROBOT_COLUMNS, TEACHER_ACTION_KEY, dataset_features, has_teacher_action
 from dwmp_data.spec import CONTROL_HZ, DEPTH_SHAPE
 
 ROBOT_TYPE = "unitree_g1_29dof"
@@ -42,12 +42,25 @@ def read_info(path: Path) -> dict:
         raise DatasetError(f"{info_path} is corrupt ({e})") from e
 
 
-def check_schema(path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE) -> None:
-    """Raise DatasetError listing the differences if ``path`` is not a dwmp dataset of this schema."""
+def check_schema(path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE, teacher_action: bool | None = None) -> bool:
+    """Raise DatasetError listing the differences if ``path`` is not a dwmp dataset of this schema.
+
+    ``teacher_action``: whether the dataset must store the teacher's labels (``action.teacher``), or
+    None for its own choice (a teacher dataset is checked as one, a student dataset as one).
+    Returns whether it stores them."""
     info = read_info(path)
-    have, want = _schema_signature(info.get("features", {})), _schema_signature(dataset_features(depth_shape))
+    feats = info.get("features", {})
     if info.get("fps") != CONTROL_HZ:
         raise DatasetError(f"{path} is recorded at {info.get('fps')} fps, dwmp writes {CONTROL_HZ}")
+    own = has_teacher_action(feats)
+    if teacher_action is not None and teacher_action != own:
+        kind = "a student dataset with teacher labels" if own else "a dataset without teacher labels"
+        raise DatasetError(
+            f"{path} is {kind} ({TEACHER_ACTION_KEY} {'present' if own else 'absent'}); "
+            f"episodes {'with' if teacher_action else 'without'} labels cannot be appended to it. "
+            "Use another --root/--repo-id; nothing was changed."
+        )
+    have, want = _schema_signature(feats), _schema_signature(dataset_features(depth_shape, own))
     diffs = [k for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k)]
     if diffs:
         detail = "; ".join(f"{k}: have {have.get(k, 'missing')}, want {want.get(k, 'missing')}" for k in diffs[:3])
@@ -55,6 +68,7 @@ def check_schema(path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE) -> None
             f"{path} has a different schema ({len(diffs)} feature(s) differ: {detail}). "
             "Use another --root/--repo-id; nothing was changed."
         )
+    return own
 
 
 def depth_shape_of(info: dict) -> tuple[int, int] | None:
@@ -72,7 +86,7 @@ def check_features(path: Path, keys: tuple[str, ...] = EPISODE_KEYS, depth_shape
     if missing:
         raise DatasetError(f"{path} lacks the feature(s) {missing}; it has {sorted(feats)}")
     have = _schema_signature({k: feats[k] for k in keys})
-    want = _schema_signature(dataset_features(depth_shape or depth_shape_of(info) or DEPTH_SHAPE))
+    want = _schema_signature(dataset_features(depth_shape or depth_shape_of(info) or DEPTH_SHAPE, teacher_action=True))
     diffs = [k for k in keys if have[k] != want[k]]
     if diffs:
         k = diffs[0]

@@ -12,7 +12,7 @@ import numpy as np
 
 from dwmp_data.episodes import PHASES, EpisodeData
 from dwmp_data.errors import DatasetError
-from dwmp_data.features import FEATURES, META_COLUMNS, dataset_features
+from dwmp_data.features import META_COLUMNS, TEACHER_ACTION_KEY, dataset_columns, dataset_features
 from dwmp_data.lerobot_io.checkpoint import needs_recovery, recover, write_checkpoint
 from dwmp_data.lerobot_io.schema import ROBOT_TYPE, check_schema
 from dwmp_data.sim.scenes import SCENE_VERSION
@@ -55,6 +55,9 @@ class EpisodeWriter:
 
     ``mode``: ``"create"`` (the directory must not exist), ``"resume"`` (it must exist with the
     same schema; a killed run is first rolled back to its last checkpoint).
+    ``teacher_action``: the dataset stores the teacher's label of every step (``action.teacher``, a
+    student dataset) and every episode written must carry them; None on resume takes the dataset's
+    own choice, on create means False.
     """
 
     def __init__(
@@ -66,6 +69,7 @@ class EpisodeWriter:
         depth_shape: tuple[int, int] = DEPTH_SHAPE,
         log=print,
         lazy: bool = False,
+        teacher_action: bool | None = None,
     ):
         """Checks (and crash recovery) happen here; ``lazy`` defers opening lerobot to
         :meth:`open` or the first write, so a caller can start work meanwhile."""
@@ -76,8 +80,9 @@ class EpisodeWriter:
         if mode == "create":
             if self.path.exists():
                 raise DatasetError(f"{self.path} already exists; pass --resume to continue it, or choose another --repo-id")
+            self.teacher_action = bool(teacher_action)
         elif mode == "resume":
-            check_schema(self.path, depth_shape)
+            self.teacher_action = check_schema(self.path, depth_shape, teacher_action)
             if needs_recovery(self.path):
                 recover(self.path, log)
         else:
@@ -95,7 +100,7 @@ class EpisodeWriter:
             ds = LeRobotDataset.create(
                 self.repo_id,
                 fps=CONTROL_HZ,
-                features=dataset_features(self.depth_shape),
+                features=dataset_features(self.depth_shape, self.teacher_action),
                 root=self.path,
                 robot_type=ROBOT_TYPE,
                 use_videos=False,
@@ -118,12 +123,18 @@ class EpisodeWriter:
         m = ep.meta
         if m.phase not in PHASES:
             raise ValueError(f"unknown phase {m.phase!r}")
+        if (ep.teacher_action is not None) != self.teacher_action:
+            raise DatasetError(
+                f"{self.path} {'stores' if self.teacher_action else 'has no'} teacher labels ({TEACHER_ACTION_KEY}), "
+                f"but episode {m.plan_index} ({m.policy_id}, phase {m.phase}) is {'un' if ep.teacher_action is None else ''}labelled; "
+                "write labelled student episodes and unlabelled ones to separate datasets"
+            )
         meta_values = {}
         for name, (dtype, field) in META_COLUMNS.items():
             v = SCENE_VERSION if field == "scene_version" else getattr(m, field)
             meta_values[name] = v if dtype == "string" else np.array([v], dtype=dtype)
         task = f"{m.family}: reach the target"
-        columns = {f.key: f.frames(ep) for f in FEATURES}
+        columns = {f.key: f.frames(ep) for f in dataset_columns(self.teacher_action)}
         with _fast_paths():
             for t in range(len(ep)):
                 self.ds.add_frame({**{k: v[t] for k, v in columns.items()}, "task": task, **meta_values})

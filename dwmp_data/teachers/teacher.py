@@ -3,7 +3,8 @@
 It reads the ground-truth scene and base pose (``Observation.privileged``), follows the
 :mod:`planner` field, switches posture before each obstacle (standing still while a posture
 ramps in when it must) and outputs the 29 joint targets of the walking policy: the action the
-student imitates. An exploration level perturbs it like a teacher still in training.
+student imitates. An exploration level perturbs it like a teacher still in training; ``label``
+gives the unperturbed expert action for any state, whoever acted (DAgger).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from dwmp_data.sim.env import Observation, yaw_of
 from dwmp_data.sim.scenes import SceneRecord
-from dwmp_data.spec import PRIVILEGED
+from dwmp_data.spec import ACTION, PRIVILEGED, STATE
 from dwmp_data.teachers.exploration import LEVELS, Explorer
 from dwmp_data.teachers.planner import DirectionField, PlannerConfig, _wrap
 from dwmp_data.teachers.walking import CROUCH, DEEP_CROUCH, TUCKED, UPRIGHT, WalkingController
@@ -95,3 +96,21 @@ class PrivilegedTeacher:
         cmd = self.explorer.command(self.command(obs))
         self.last_command = cmd
         return self.explorer.action(self.walker.act(obs.state, cmd))
+
+    def label(self, obs: Observation) -> np.ndarray:
+        """The expert's 29 joint targets for this state, with no exploration: a DAgger label.
+
+        The walking controller first shadows the executed history (its previous action and gait
+        clock from ``obs.state``, :meth:`WalkingController.shadow`), so the label answers what was
+        actually done, whoever did it. Call it on every step of the episode from ``reset`` on (the
+        posture ramp advances once per call) and on an instance of its own: labelling with the
+        teacher that is also acting would advance its ramp twice and overwrite its history.
+        """
+        assert self.field is not None, "call reset(scene, seed) first"
+        assert obs.state.shape == (STATE.size,), f"state must be ({STATE.size},), got {obs.state.shape}"
+        self.walker.shadow(obs.state)
+        cmd = self.command(obs)
+        self.last_command = cmd
+        out = self.walker.act(obs.state, cmd)
+        assert out.shape == (ACTION.size,)
+        return out

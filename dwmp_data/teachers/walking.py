@@ -20,6 +20,8 @@ from dwmp_data.spec import CONTROL_HZ, DEFAULT_JOINT_POS, JOINT_NAMES, NUM_JOINT
 ACTION_SCALE = 0.25
 GAIT_HZ = 1.0
 STAND_EPS = 0.01
+#: rad: a clock whose feet are closer than this is a standing one (both at pi); walking, they are pi apart.
+STAND_GAP = 0.5
 
 #: The walking policy's own input layout (not dwmp's wire format), alphabetical by term.
 LOCO_OBS = Layout(
@@ -146,6 +148,32 @@ class WalkingController:
                 self.phase = np.array([0.0, math.pi])
             self.phase = np.mod(self.phase + 2 * math.pi * GAIT_HZ / CONTROL_HZ + math.pi, 2 * math.pi) - math.pi
         self.standing = not moving
+
+    def shadow(self, state: np.ndarray) -> None:
+        """Take the executed loop's history from ``state``, before :meth:`act` on that state.
+
+        The policy's input holds its own previous raw action and gait clock. When something else
+        acted (a student, a noisy teacher), those must be what was executed, or the expert answers a
+        history that never happened (DAgger labels, issue 10):
+
+        - previous raw action: the one that gives the executed targets (``prev_action``) under the
+          current posture offset, ``(q_target - default - offset) / ACTION_SCALE``;
+        - gait clock: the state's ``gait_clock``, the clock of the controller in the loop (for a
+          student, the env's own free-running clock); standing is read off it (both feet at pi,
+          docs/g1_facts.md §2.3). The reset clock [0, pi] reads as moving, which :meth:`act` treats
+          exactly like a standing start.
+
+        The posture ramp is not shadowed: it follows this controller's own ``set_posture`` decisions,
+        which follow the executed states when it is queried every step.
+        """
+        state = np.asarray(state)
+        assert state.shape == (STATE.size,), f"state must be ({STATE.size},), got {state.shape}"
+        executed = STATE.get(state, "prev_action").astype(float)
+        self.raw_action = ((executed - DEFAULT_JOINT_POS - self.offset) / ACTION_SCALE).astype(np.float32)
+        clock = STATE.get(state, "gait_clock").astype(float)  # sin_left, sin_right, cos_left, cos_right
+        self.phase = np.arctan2(clock[0:2], clock[2:4])
+        gap = np.mod(self.phase[0] - self.phase[1] + math.pi, 2 * math.pi) - math.pi
+        self.standing = bool(abs(gap) < STAND_GAP)
 
     def observation(self, state: np.ndarray, command: np.ndarray) -> np.ndarray:
         """The policy's 100-float input from dwmp's state vector and a (vx, vy, wz) command."""

@@ -1,0 +1,97 @@
+"""Table III: success per obstacle family, seen and unseen, for the teacher and trained students, on
+the same scenes and seeds.
+
+Clean success (reached the target without touching any obstacle) is the paper's metric: its
+episodes end at a collision, and since episodes are deterministic, an episode is clean exactly when
+the same episode with ``--contact-terminates`` succeeds. Success with contacts allowed is beside it.
+The teacher runs as ``dwmp eval`` runs it (its own gait clock); students run in lockstep envs
+(``dwmp_data.vec_rollout``), their best checkpoints, the policy's mean.
+
+    python benchmarks/student_eval.py --student dwmp=runs/student_dwmp [--student raw=runs/student_raw] [--episodes 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import _record
+
+from dwmp_data.collect import PlanItem
+from dwmp_data.rollout import EpisodeResult, run_episode, summarise
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.sim.scenes import FAMILIES, SPLITS, make_scene
+from dwmp_data.teachers.teacher import PrivilegedTeacher
+from dwmp_data.vec_rollout import run_episodes
+from dwmp_models.student import StudentBatchPolicy, load_student
+
+#: The paper's Table III (success per family: ceil, bar, narrow, mbar, mceilbar).
+PAPER = {
+    "DWMP": (0.95, 0.85, 0.90, 0.90, 0.85),
+    "HumanoidPF": (0.90, 0.85, 0.85, 0.80, 0.90),
+    "Dreamer-v3": (0.85, 0.65, 0.75, 0.70, 0.85),
+    "VAE": (0.80, 0.80, 0.85, 0.80, 0.70),
+    "direct distillation": (0.85, 0.90, 0.90, 0.75, 0.80),
+}
+
+
+def scenes(episodes: int, seed: int, difficulty: float) -> list[PlanItem]:
+    """``episodes`` scenes per family and split; scene seed ``seed + k`` (as ``dwmp eval`` numbers them)."""
+    items = []
+    for split in SPLITS:
+        for fam in FAMILIES:
+            for k in range(episodes):
+                items.append(PlanItem(len(items), fam, split, seed + k, difficulty))
+    return items
+
+
+def table_of(results: list[EpisodeResult]) -> dict:
+    return {split: summarise([r for r in results if r.split == split]) for split in SPLITS}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--student", action="append", default=[], help="NAME=RUN_DIR (repeatable)")
+    ap.add_argument("--episodes", type=int, default=20, help="per family and split")
+    ap.add_argument("--seed", type=int, default=2_000_000)
+    ap.add_argument("--difficulty", type=float, default=0.0)
+    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--max-episode-s", type=float, default=30.0)
+    _record.add_results_arg(ap, "student_eval")
+    args = ap.parse_args()
+    clock = _record.start()
+    items = scenes(args.episodes, args.seed, args.difficulty)
+    env_cfg = EnvConfig(max_time_s=args.max_episode_s)
+    rows, walls = {}, {}
+
+    t0 = time.perf_counter()
+    env, teacher, res = G1ObstacleEnv(env_cfg), PrivilegedTeacher(), []
+    for it in items:
+        res.append(run_episode(env, teacher, make_scene(it.family, it.split, it.seed, it.difficulty), it.seed))
+    rows["teacher"], walls["teacher"] = table_of(res), time.perf_counter() - t0
+    meta = {"teacher": "privileged teacher (fastsac), exploration 0"}
+
+    for spec in args.student:
+        name, _, run = spec.partition("=")
+        t0 = time.perf_counter()
+        student, norm, ck = load_student(Path(run))
+        eps = run_episodes(StudentBatchPolicy(student, norm, args.envs), items, env_cfg, args.envs, 2)
+        res = [EpisodeResult.of(e.meta) for e in eps]
+        rows[name], walls[name] = table_of(res), time.perf_counter() - t0
+        meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
+    for name, t in rows.items():
+        for split in SPLITS:
+            line = " ".join(f"{f} {t[split][f]['clean_success']:.2f}/{t[split][f]['success']:.2f}" for f in FAMILIES)
+            print(f"{name:10s} {split:6s} clean/success: {line}")
+    _record.write(
+        args.results,
+        "student_eval",
+        args,
+        {"families": list(FAMILIES), "rows": rows, "policies": meta, "wall_s": walls, "paper": PAPER, "episodes": args.episodes},
+        clock,
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,515 @@
+"""Phase 2 of the paper: Algorithm 1, student policy training with world-model finetuning.
+
+    1  initialise pi_theta, D_student <- {}                          init()
+    2  for iteration = 1 .. N:
+    3      roll out pi_theta in the environment                        rollout()
+    4      store the transitions in D_student (+ the LeRobot dataset)  store()
+    5      update the Koopman model and the RSSM on D_student          update_world_model()
+    6      update pi_theta with L_student on D_student and D_teacher   update_policy()
+       (every --eval-every iterations: evaluate on every family, seen and unseen; keep the best)
+
+Line 3 runs ``envs`` environments in lockstep with one batched forward pass of the encoders and
+the policy per control step (:mod:`dwmp_data.vec_rollout`); the executed action is the policy's
+mean. Every student step is labelled by the privileged teacher for that state (DAgger): the
+teacher shadows the executed history (``PrivilegedTeacher.label``), and the student carries the
+env's own gait clock.
+
+Line 5 trains the encoders (Koopman phi/psi, the depth VAE, the posterior, decoders) by the world
+model's own loss on student windows; the transition layers (K, the GRU and the prior) stay as
+pretrained (the paper's Fig. 1). ``warmup=False`` starts the world model from random weights
+(Fig. 4's ablation); its validation depth reconstruction on held-out teacher windows is logged
+every iteration (``val_depth_mse``) to draw Fig. 4.
+
+Line 6, Eq. (student_loss): lambda_bc x the Gaussian negative log-likelihood of the teacher's
+actions, on D_teacher windows (the teacher acted) and on relabelled D_student windows (the label of
+the student's own states). The reward term of Eq. (student_loss) is not in this loop yet: the
+policy is trained by imitation alone.
+
+Every iteration ends with a checkpoint (policy, world model, optimisers, every RNG, the replay
+buffer as a pointer into the run's LeRobot dataset, evaluation history): a run killed at any point
+resumes with ``resume=True`` to the same result as an uninterrupted run. The dataset is written
+before the checkpoint; an iteration whose episodes reached the dataset but whose checkpoint did
+not is re-run on resume (its rollouts are deterministic) without writing them twice.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dwmp_data.collect import CollectPlan, PlanItem
+from dwmp_data.episodes import EpisodeData
+from dwmp_data.errors import DatasetError, ExistsError, MissingError, UsageError
+from dwmp_data.features import DEPTH_KEY, MODEL_KEYS, TEACHER_ACTION_KEY
+from dwmp_data.lerobot_io import EpisodeWriter, episode_table, read_info
+from dwmp_data.rollout import EpisodeResult, summarise
+from dwmp_data.sampler import FrameStore, WindowSampler, read_dataset_episode
+from dwmp_data.signals import StopRequest
+from dwmp_data.sim.env import EnvConfig
+from dwmp_data.sim.scenes import SPLITS
+from dwmp_data.spec import wire_signature
+from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
+from dwmp_data.vec_rollout import run_episodes
+from dwmp_models.batch import Batch, Normalizer
+from dwmp_models.checkpoint import CheckpointError, dataset_identity, load_world_model, save_checkpoint
+from dwmp_models.config import FinetuneConfig, StudentConfig, WorldModelConfig
+from dwmp_models.factory import build_world_model
+from dwmp_models.replay import ReplayBuffer
+from dwmp_models.student import BEST, LAST, STUDENT_FORMAT, Student, StudentBatchPolicy, build_student
+
+#: Evaluation scenes use their own seeds, far from the training plan's (seed + i).
+EVAL_SEED = 1_000_000
+#: Settings a resumed run may change; anything else must match the checkpoint.
+RESUMABLE = frozenset({"iterations", "eval_every", "threads", "device"})
+VAL_WINDOWS = 32
+METRICS = "metrics.jsonl"
+
+
+# ---------------------------------------------------------------- line 1
+def init_world_model(world_model: Path | None, scfg: StudentConfig, warmup: bool, store: FrameStore, train_eps, seed: int):
+    """(world model or None, normaliser, its config or None) for the representation."""
+    kind = scfg.model_kind
+    if kind is None:
+        if world_model is not None:
+            raise UsageError("--representation raw trains its own encoder: it takes no --world-model")
+        return None, Normalizer.fit(store, train_eps), None
+    if world_model is None:
+        raise UsageError(f"--representation {scfg.representation} reads a {kind} world model: pass --world-model RUN_DIR")
+    model, norm, ck = load_world_model(world_model)
+    if model.kind != kind:
+        raise UsageError(
+            f"--representation {scfg.representation} needs a {kind} world model; {world_model} holds a {model.kind} model"
+        )
+    cfg = WorldModelConfig.from_dict(ck["model_config"])
+    if not warmup:  # Fig. 4's ablation: the same architecture from random weights, statistics from the teacher data
+        torch.manual_seed(seed)
+        model, norm = build_world_model(cfg), Normalizer.fit(store, train_eps)
+    return model.train(), norm, cfg
+
+
+def freeze_transitions(student: Student) -> None:
+    model = student.representation.world_model
+    if model is not None:
+        for p in model.transition_parameters():
+            p.requires_grad_(False)
+
+
+def policy_parameters(student: Student) -> list[torch.nn.Parameter]:
+    """What L_student trains: the head, and the representation when the policy loss shapes it (raw)."""
+    params = list(student.head.parameters())
+    if student.representation.trained_by_policy_loss:
+        params += list(student.representation.parameters())
+    return params
+
+
+# ---------------------------------------------------------------- line 3
+def iteration_items(plan: CollectPlan, cfg: FinetuneConfig, iteration: int) -> list[PlanItem]:
+    n = cfg.episodes_per_iter
+    return plan.items((iteration - 1) * n, iteration * n)
+
+
+def rollout(
+    student: Student,
+    norm: Normalizer,
+    items: list[PlanItem],
+    env_cfg: EnvConfig,
+    cfg: FinetuneConfig,
+    walking_policy: str,
+    labels: bool = True,
+) -> list[EpisodeData]:
+    """The student in ``min(envs, len(items))`` lockstep environments, labelled by the teacher (DAgger)."""
+    envs = min(cfg.envs, len(items))
+    policy = StudentBatchPolicy(student, norm, envs, cfg.device)
+    labeler = functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking_policy)) if labels else None
+    return run_episodes(policy, items, env_cfg, envs, cfg.threads, labeler=labeler, phase="student")
+
+
+# ---------------------------------------------------------------- line 4
+def store(buffer: ReplayBuffer, writer: EpisodeWriter, episodes: list[EpisodeData], written: set[int]) -> None:
+    for ep in episodes:
+        buffer.add(ep)
+        if ep.meta.plan_index not in written:  # a re-run iteration after a crash: already in the dataset
+            writer.write(ep)
+            written.add(ep.meta.plan_index)
+    writer.checkpoint()
+
+
+# ---------------------------------------------------------------- line 5
+def update_world_model(model, buffer: ReplayBuffer, norm: Normalizer, opt, cfg: FinetuneConfig, device) -> dict:
+    if model is None or cfg.wm_steps == 0 or not len(buffer):
+        return {}
+    model.train()
+    acc: dict[str, float] = {}
+    for _ in range(cfg.wm_steps):
+        loss, terms = model(Batch.from_windows(buffer.sample(cfg.batch), norm, device))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.encoder_parameters(), cfg.grad_clip)
+        opt.step()
+        for k, v in terms.items():
+            acc[f"wm_{k}"] = acc.get(f"wm_{k}", 0.0) + float(v.detach()) / cfg.wm_steps
+    return acc
+
+
+# ---------------------------------------------------------------- line 6
+def loss_mask(batch: Batch, burn_in: int) -> torch.Tensor:
+    """Valid steps after the burn-in: the recurrent state has seen ``burn_in`` frames of the window."""
+    m = batch.mask.clone()
+    m[:, :burn_in] = 0.0
+    return m
+
+
+def student_loss(student: Student, parts: list[tuple[str, torch.Tensor, torch.Tensor, torch.Tensor, float]], cfg) -> tuple:
+    """Eq. (student_loss) without its reward term: lambda_bc * -log pi(a_teacher | x), on D_teacher and
+    on the relabelled D_student. ``parts``: (name, features x, teacher actions, loss mask, share)."""
+    terms, loss = {}, 0.0
+    for name, x, labels, mask, share in parts:
+        nll = student.nll(x, labels, mask)
+        terms[name] = nll
+        loss = loss + share * nll
+    total = cfg.lambda_bc * loss
+    terms["policy_loss"] = total
+    return total, terms
+
+
+def draw(teacher: WindowSampler, buffer: ReplayBuffer, norm: Normalizer, n: int, cfg: FinetuneConfig, device) -> list:
+    """``n`` windows, ``teacher_share`` of them from D_teacher (all while D_student is empty), as
+    (name, Batch, normalised teacher actions, share) per dataset."""
+    n_teacher = n if not len(buffer) else round(n * cfg.teacher_share)
+    out = []
+    if n_teacher:
+        tb = Batch.from_windows(teacher.sample(n_teacher), norm, device)
+        out.append(("bc_teacher", tb, tb.action, cfg.teacher_share if len(buffer) else 1.0))
+    if n - n_teacher > 0:
+        w = buffer.sample(n - n_teacher)
+        labels = torch.from_numpy(norm.action(w[TEACHER_ACTION_KEY])).to(device)
+        out.append(("bc_student", Batch.from_windows(w, norm, device), labels, 1.0 - cfg.teacher_share))
+    return out
+
+
+def update_policy(
+    student: Student, teacher: WindowSampler, buffer: ReplayBuffer, norm: Normalizer, opt, params, cfg: FinetuneConfig, device
+) -> dict:
+    """``policy_steps`` Adam steps on L_student. A world model's features only change when its encoders
+    do (line 5), so a pool of ``policy_windows`` windows is encoded once and the steps draw minibatches
+    from it; the raw representation, trained by this loss, encodes every minibatch anew."""
+    acc: dict[str, float] = {}
+    pool = None
+    if not student.representation.trained_by_policy_loss:
+        pool = {}
+        for _ in range(max(1, cfg.policy_windows // cfg.batch)):
+            for name, b, labels, share in draw(teacher, buffer, norm, cfg.batch, cfg, device):
+                x = student.features(b)
+                entry = pool.setdefault(name, [[], [], [], share])
+                for lst, v in zip(entry, (x, labels, loss_mask(b, cfg.burn_in))):
+                    lst.append(v)
+        pool = {k: (torch.cat(x), torch.cat(a), torch.cat(m), share) for k, (x, a, m, share) in pool.items()}
+    for _ in range(cfg.policy_steps):
+        if pool is None:
+            parts = [
+                (k, student.features(b), a, loss_mask(b, cfg.burn_in), sh)
+                for k, b, a, sh in draw(teacher, buffer, norm, cfg.batch, cfg, device)
+            ]
+        else:
+            parts = []
+            for k, (x, a, m, sh) in pool.items():
+                n = max(1, round(cfg.batch * sh))
+                idx = torch.randint(len(x), (n,))
+                parts.append((k, x[idx], a[idx], m[idx], sh))
+        loss, terms = student_loss(student, parts, cfg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        for k, v in terms.items():
+            acc[k] = acc.get(k, 0.0) + float(v.detach()) / cfg.policy_steps
+    return acc
+
+
+# ---------------------------------------------------------------- evaluation
+def eval_items(families: tuple[str, ...], cfg: FinetuneConfig, difficulty: float) -> list[PlanItem]:
+    """``eval_episodes`` scenes per family and split, the same for every iteration and every run."""
+    items = []
+    for split in SPLITS:
+        plan = CollectPlan(families, split, EVAL_SEED, difficulty)
+        items += plan.items(0, cfg.eval_episodes * len(families))
+    return items
+
+
+def evaluate_student(student, norm, families, cfg: FinetuneConfig, difficulty, env_cfg, walking_policy) -> dict:
+    """Success and clean success (no obstacle contact, the paper's metric) per split and family."""
+    eps = rollout(student, norm, eval_items(families, cfg, difficulty), env_cfg, cfg, walking_policy, labels=False)
+    out = {}
+    for split in SPLITS:
+        rs = [EpisodeResult.of(e.meta) for e in eps if e.meta.split == split]
+        out[split] = summarise(rs)
+    return out
+
+
+def mean_success(summary: dict, key: str = "clean_success") -> float:
+    vals = [s[key] for split in summary.values() for s in split.values()]
+    return float(np.mean(vals)) if vals else 0.0
+
+
+@torch.no_grad()
+def val_depth_mse(model, batch: Batch | None) -> float | None:
+    """Fig. 4: per-pixel depth reconstruction MSE of held-out teacher windows (units of the far clip)."""
+    if model is None or batch is None:
+        return None
+    was = model.training
+    model.eval()
+    out = float((model.reconstruct(batch)["depth"] - batch.depth).square().mean())
+    model.train(was)
+    return out
+
+
+# ---------------------------------------------------------------- the run
+def finetune_student(
+    teacher_dataset: Path | str,
+    world_model: Path | str | None,
+    out: Path | str,
+    cfg: FinetuneConfig,
+    scfg: StudentConfig,
+    families: tuple[str, ...],
+    split: str = "seen",
+    difficulty: float = 0.0,
+    env_cfg: EnvConfig = EnvConfig(),
+    student_dataset: Path | str | None = None,
+    resume: bool = False,
+    walking_policy: str = "fastsac",
+    on_iteration=None,
+    log=print,
+) -> dict:
+    """Algorithm 1; returns the run summary (also written to OUT/summary.json)."""
+    teacher_dataset, out = Path(teacher_dataset), Path(out)
+    world_model = Path(world_model) if world_model is not None else None
+    student_dataset = Path(student_dataset) if student_dataset is not None else out / "student_dataset"
+    device = torch.device(cfg.device)
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA device is available here")
+    ck_path = out / LAST
+    if not resume and ck_path.exists():
+        raise ExistsError(f"{out} already holds a student run; pass --resume to continue it, or choose another --out")
+    if resume and not ck_path.exists():
+        raise MissingError(f"--resume: no student checkpoint at {ck_path}")
+    if not resume and student_dataset.exists():
+        raise ExistsError(f"{student_dataset} already exists; choose another --student-dataset (or --resume)")
+    env_cfg = replace(env_cfg, max_time_s=cfg.max_episode_s)
+    if not env_cfg.render_depth:
+        raise UsageError("the student sees depth: the environment must render it")
+
+    # Line 1: pi_theta, the world model, D_teacher, D_student.
+    if not teacher_dataset.exists():
+        raise MissingError(f"--teacher-dataset {teacher_dataset} does not exist (collect one with `dwmp collect`)")
+    tstore = FrameStore.open(teacher_dataset, log=log)
+    teacher = WindowSampler(tstore, seq_len=cfg.seq_len, keys=MODEL_KEYS, part="train", seed=cfg.seed)
+    val_windows = _val_windows(tstore, cfg)
+    model, norm, wm_cfg = init_world_model(world_model, scfg, cfg.warmup, tstore, teacher.episodes, cfg.seed)
+    data_shape = tuple(tstore.arrays[DEPTH_KEY].shape[1:3])
+    depth_shape = model.depth_shape if model is not None else data_shape
+    if tuple(depth_shape) != data_shape:
+        raise UsageError(f"the world model reads depth {depth_shape}, the teacher dataset holds {data_shape}")
+    channels = wm_cfg.channels if wm_cfg is not None else WorldModelConfig().channels
+    torch.manual_seed(cfg.seed)
+    student = build_student(scfg, model, channels, depth_shape).to(device)
+    freeze_transitions(student)
+    params = policy_parameters(student)
+    opt_pi = torch.optim.Adam(params, lr=cfg.lr)
+    opt_wm = torch.optim.Adam(model.encoder_parameters(), lr=cfg.wm_lr) if model is not None else None
+    buffer = ReplayBuffer(cfg.buffer_frames, cfg.seq_len, cfg.seed)
+    plan = CollectPlan(families, split, cfg.seed, difficulty)
+    identity = dataset_identity(teacher_dataset, tstore.episodes)
+    settings = {
+        "finetune": asdict(cfg),
+        "student": asdict(scfg),
+        "families": list(families),
+        "split": split,
+        "difficulty": difficulty,
+        "env": _env_dict(env_cfg),
+        "walking_policy": walking_policy,
+        "world_model": str(world_model) if world_model else None,
+    }
+
+    start, history, best = 0, [], None
+    if resume:
+        ck = _load_resume(ck_path, settings, identity)
+        student.load_state_dict(ck["student"])
+        opt_pi.load_state_dict(ck["optim_policy"])
+        if opt_wm is not None:
+            opt_wm.load_state_dict(ck["optim_wm"])
+        norm = Normalizer.from_dict(ck["normalizer"])
+        start, history, best = int(ck["iteration"]), ck["history"], ck["best"]
+    val = Batch.from_windows(val_windows, norm, device) if val_windows is not None else None
+    writer = EpisodeWriter(
+        student_dataset,
+        f"local/{student_dataset.name}",
+        mode="resume" if resume else "create",
+        checkpoint_s=float("inf"),
+        depth_shape=tuple(depth_shape),
+        log=log,
+        teacher_action=True,
+    )
+    written = {int(r["plan_index"]) for r in episode_table(student_dataset)} if resume else set()
+    if resume:  # after the writer rolled a killed dataset back to its last checkpoint
+        _refill(buffer, student_dataset, ck["buffer_episodes"], log)
+        _set_rng(ck["rng"], teacher, buffer)
+        log(f"resuming {out} at iteration {start} ({len(buffer)} episodes back in D_student)")
+    out.mkdir(parents=True, exist_ok=True)
+    _truncate(out / METRICS, start)
+
+    def checkpoint(iteration: int, path: Path = ck_path) -> None:
+        save_checkpoint(
+            path,
+            {
+                "format": STUDENT_FORMAT,
+                "iteration": iteration,
+                "settings": settings,
+                "student_config": asdict(scfg),
+                "world_model_config": wm_cfg.to_dict() if wm_cfg else None,
+                "channels": list(channels),
+                "depth_shape": list(depth_shape),
+                "wire": wire_signature(tuple(depth_shape)),
+                "normalizer": norm.to_dict(),
+                "teacher_dataset": {"path": str(teacher_dataset), "identity": identity},
+                "student_dataset": str(student_dataset),
+                "buffer_episodes": [e.meta.plan_index for e in buffer.episodes],
+                "student": student.state_dict(),
+                "optim_policy": opt_pi.state_dict(),
+                "optim_wm": opt_wm.state_dict() if opt_wm is not None else None,
+                "rng": _rng(teacher, buffer),
+                "history": history,
+                "best": best,
+            },
+        )
+
+    summary_eval = best["eval"] if best else None
+    interrupted, last = False, start
+    with StopRequest(second_interrupts=True) as stop:
+        for it in range(start + 1, cfg.iterations + 1):
+            t0, last = time.perf_counter(), it
+            episodes = rollout(student, norm, iteration_items(plan, cfg, it), env_cfg, cfg, walking_policy)  # line 3
+            t_roll = time.perf_counter() - t0
+            store(buffer, writer, episodes, written)  # line 4
+            t1 = time.perf_counter()
+            wm_terms = update_world_model(model, buffer, norm, opt_wm, cfg, device)  # line 5
+            pi_terms = update_policy(student, teacher, buffer, norm, opt_pi, params, cfg, device)  # line 6
+            steps = sum(len(e) for e in episodes)
+            row = {
+                "iteration": it,
+                "env_steps": steps,
+                "env_steps_per_s": steps / t_roll,
+                "rollout_s": t_roll,
+                "update_s": time.perf_counter() - t1,
+                "train_success": float(np.mean([e.meta.outcome == "success" for e in episodes])),
+                "train_clean_success": float(
+                    np.mean([e.meta.outcome == "success" and e.meta.contact_steps == 0 for e in episodes])
+                ),
+                "buffer_frames": buffer.frames,
+                "val_depth_mse": val_depth_mse(model, val),
+                **wm_terms,
+                **pi_terms,
+            }
+            if it % cfg.eval_every == 0 or it == cfg.iterations:
+                res = evaluate_student(student, norm, families, cfg, difficulty, env_cfg, walking_policy)
+                score, loose = mean_success(res), mean_success(res, "success")
+                row.update(eval_clean_success=score, eval_success=loose)
+                history.append({"iteration": it, "eval": res, "clean_success": score, "success": loose})
+                # best: clean success (the paper's metric), ties broken by success with contacts allowed
+                if best is None or (score, loose) > (best["clean_success"], best.get("success", 0.0)):
+                    best = {"iteration": it, "clean_success": score, "success": loose, "eval": res}
+                    checkpoint(it, out / BEST)
+                summary_eval = res
+            with open(out / METRICS, "a") as f:
+                f.write(json.dumps(row, sort_keys=True) + "\n")
+            checkpoint(it)
+            if on_iteration is not None:
+                on_iteration(row)
+            if stop.requested and it < cfg.iterations:
+                interrupted = True
+                log(f"interrupted: checkpoint at iteration {it} in {ck_path}; continue with --resume")
+                break
+    writer.close()
+    summary = {
+        "out": str(out),
+        "representation": scfg.representation,
+        "iteration": last,
+        "iterations": cfg.iterations,
+        "interrupted": interrupted,
+        "best": best,
+        "last_eval": summary_eval,
+        "student_dataset": str(student_dataset),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
+    if interrupted:
+        raise KeyboardInterrupt
+    return summary
+
+
+# ---------------------------------------------------------------- plumbing
+def _env_dict(env_cfg: EnvConfig) -> dict:
+    return json.loads(json.dumps(asdict(env_cfg), default=str))
+
+
+def _val_windows(store: FrameStore, cfg: FinetuneConfig) -> dict | None:
+    """Fixed held-out teacher windows (evenly spaced, deterministic) for Fig. 4's validation loss."""
+    try:
+        s = WindowSampler(store, seq_len=cfg.seq_len, keys=MODEL_KEYS, part="val", pad=False)
+    except DatasetError:  # no held-out windows of this length
+        return None
+    ids = np.unique(np.linspace(0, len(s) - 1, min(VAL_WINDOWS, len(s))).round().astype(int))
+    return s.windows(ids)
+
+
+def _rng(teacher: WindowSampler, buffer: ReplayBuffer) -> dict:
+    return {"torch": torch.get_rng_state(), "teacher": teacher.rng.bit_generator.state, "buffer": buffer.rng.bit_generator.state}
+
+
+def _set_rng(st: dict, teacher: WindowSampler, buffer: ReplayBuffer) -> None:
+    torch.set_rng_state(st["torch"])
+    teacher.rng.bit_generator.state = st["teacher"]
+    buffer.rng.bit_generator.state = st["buffer"]
+
+
+def _load_resume(path: Path, settings: dict, identity: str) -> dict:
+    from dwmp_models.checkpoint import read_checkpoint
+
+    ck = read_checkpoint(path, STUDENT_FORMAT, "dwmp student checkpoint", "train one with `dwmp finetune-student`")
+    old = ck["settings"]
+    diff = {}
+    for k, v in settings.items():
+        if k == "finetune":
+            diff.update({f: (old[k].get(f), x) for f, x in v.items() if f not in RESUMABLE and old[k].get(f) != x})
+        elif old.get(k) != v:
+            diff[k] = (old.get(k), v)
+    if diff:
+        raise CheckpointError(f"--resume: settings differ from the checkpoint (checkpoint, now): {diff}")
+    if ck["teacher_dataset"]["identity"] != identity:
+        raise CheckpointError(f"--resume: the run was trained on another teacher dataset ({ck['teacher_dataset']['path']})")
+    return ck
+
+
+def _refill(buffer: ReplayBuffer, dataset: Path, plan_indices: list[int], log) -> None:
+    """Rebuild D_student from the run's dataset: the episodes the checkpoint's buffer held, in order."""
+    rows = {int(r["plan_index"]): r["episode_index"] for r in episode_table(dataset)}
+    missing = [i for i in plan_indices if i not in rows]
+    if missing:
+        raise CheckpointError(
+            f"--resume: {dataset} lacks {len(missing)} episode(s) of the replay buffer (e.g. plan {missing[0]})"
+        )
+    for i in plan_indices:
+        buffer.add(read_dataset_episode(dataset, rows[i], log=log))
+    if read_info(dataset).get("total_episodes", 0) < len(plan_indices):
+        raise CheckpointError(f"--resume: {dataset} holds fewer episodes than the checkpoint's buffer")
+
+
+def _truncate(path: Path, iteration: int) -> None:
+    """Drop metric rows written after the checkpoint a resumed run starts from (a killed run's tail)."""
+    if path.exists():
+        keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["iteration"] <= iteration]
+        path.write_text("".join(ln + "\n" for ln in keep))

@@ -1,0 +1,278 @@
+"""The student policy (paper §III-D): a representation of non-privileged observations and a Gaussian head.
+
+    x_t = [z^prop_t, z^vis_t]                                   (Eq. policy_input, representation "dwmp")
+    a_t ~ pi_theta(a_t | x_t) = N(mu_theta(x_t), sigma_theta(x_t))   (Eq. policy_output)
+
+Representations (the rows of the paper's Table III) all see the same inputs: proprioception
+``[observation.state, observation.target]`` z-scored with the world model's statistics, depth in
+[0, 1] of the far clip (quantised to millimetres exactly as a dataset stores it, so online and
+offline inputs are bit-identical), and for the Dreamer baseline the previous executed action.
+Nothing privileged reaches any of them (``Observation.privileged`` and ``.scene`` are never read).
+
+- ``dwmp``: the dual world model's features, ``dwmp-nokoopman``: the same with z^prop replaced by the
+  normalised proprioception (the paper's Fig. 6-7 ablation), ``dreamer`` / ``vae``: the baselines'
+  features. Their features are detached from the policy loss: the world model's encoders adapt by
+  its own loss on student data (Algorithm 1, line 5).
+- ``raw``: direct distillation, proprioception beside a conv depth embedding trained end to end by
+  the policy loss, no world model.
+
+Actions live in normalised units (z-scores of the joint targets); the robot gets
+``mean * std + mean_a``: the policy's mean is executed (deterministic rollouts and evaluation).
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from dwmp_data.episodes import depth_to_mm
+from dwmp_data.sim.env import Observation
+from dwmp_data.sim.scenes import SceneRecord
+from dwmp_data.spec import ACTION, DEPTH_SHAPE, STATE
+from dwmp_models.batch import ACTION_DIM, NORM_CLIP, PROP_DIM, Batch, Normalizer, depth_unit
+from dwmp_models.config import StudentConfig
+from dwmp_models.layers import ConvEncoder, gaussian_params, masked_mean, mlp
+from dwmp_models.world_model import State, WorldModel
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+class Representation(nn.Module, abc.ABC):
+    """x_t from (normalised) observations, step by step online and over windows offline."""
+
+    #: True when the policy loss trains this representation (raw); False when a world model's own loss does.
+    trained_by_policy_loss: bool = False
+
+    @property
+    @abc.abstractmethod
+    def feature_dim(self) -> int: ...
+
+    @abc.abstractmethod
+    def initial_state(self, batch: int, device=None) -> State: ...
+
+    @abc.abstractmethod
+    def step(self, state: State, prop, depth, prev_action) -> tuple[torch.Tensor, State]:
+        """(B, P), (B, H, W), (B, A) a_{t-1} -> x_t (B, F) and the new state."""
+
+    @abc.abstractmethod
+    def windows(self, batch: Batch) -> torch.Tensor:
+        """x_t at every step of windows (B, T, F), each started from the initial state."""
+
+    @property
+    def world_model(self) -> WorldModel | None:
+        return None
+
+
+class WorldModelFeatures(Representation):
+    """A world model's policy input (its ``encode_step`` / ``window_features``), or, with
+    ``drop_koopman``, the dual model's z^vis beside the normalised proprioception instead of z^prop."""
+
+    def __init__(self, model: WorldModel, drop_koopman: bool = False):
+        super().__init__()
+        assert not drop_koopman or model.kind == "dwmp", "dwmp-nokoopman reads a dwmp world model"
+        self.model = model
+        self.drop_koopman = drop_koopman
+        self._d_k = model.cfg.latent_dim if drop_koopman else 0
+
+    @property
+    def world_model(self) -> WorldModel:
+        return self.model
+
+    @property
+    def feature_dim(self) -> int:
+        return self.model.feature_dim - self._d_k + (PROP_DIM if self.drop_koopman else 0)
+
+    def initial_state(self, batch: int, device=None) -> State:
+        return self.model.initial_state(batch, device)
+
+    def _swap(self, x: torch.Tensor, prop: torch.Tensor) -> torch.Tensor:
+        return torch.cat([prop, x[..., self._d_k :]], -1) if self.drop_koopman else x
+
+    def step(self, state, prop, depth, prev_action):
+        x, state = self.model.encode_step(state, prop, depth, prev_action)
+        return self._swap(x, prop), state
+
+    def windows(self, batch: Batch) -> torch.Tensor:
+        return self._swap(self.model.window_features(batch), batch.prop)
+
+
+class RawFeatures(Representation):
+    """Direct distillation's input: [proprioception, Linear(ConvEncoder(depth))], no temporal state."""
+
+    trained_by_policy_loss = True
+
+    def __init__(self, cfg: StudentConfig, channels: tuple[int, ...], depth_shape: tuple[int, int] = DEPTH_SHAPE):
+        super().__init__()
+        self.encoder = ConvEncoder(channels, depth_shape)
+        self.embed = nn.Sequential(nn.Linear(self.encoder.out_dim, cfg.raw_embed), nn.LayerNorm(cfg.raw_embed), nn.SiLU())
+        self.depth_shape = tuple(depth_shape)
+        self._dim = PROP_DIM + cfg.raw_embed
+
+    @property
+    def feature_dim(self) -> int:
+        return self._dim
+
+    def initial_state(self, batch: int, device=None) -> State:
+        return {}
+
+    def _x(self, prop, depth):
+        assert prop.shape[-1] == PROP_DIM, f"proprioception {tuple(prop.shape)}, expected last dim {PROP_DIM}"
+        return torch.cat([prop, self.embed(self.encoder(depth))], -1)
+
+    def step(self, state, prop, depth, prev_action):
+        return self._x(prop, depth), state
+
+    def windows(self, batch: Batch) -> torch.Tensor:
+        return self._x(batch.prop, batch.depth)
+
+
+class Student(nn.Module):
+    """Representation + the Gaussian policy head of Eq. (policy_output)."""
+
+    def __init__(self, cfg: StudentConfig, representation: Representation):
+        super().__init__()
+        self.cfg = cfg
+        self.representation = representation
+        self.head = mlp(representation.feature_dim, 2 * ACTION_DIM, cfg.hidden, cfg.layers)
+
+    @property
+    def depth_shape(self) -> tuple[int, int]:
+        rep = self.representation
+        return rep.world_model.depth_shape if rep.world_model is not None else rep.depth_shape
+
+    def policy(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) of the Gaussian over normalised joint targets, any leading shape."""
+        return gaussian_params(self.head(x), self.cfg.min_std)
+
+    def features(self, batch: Batch) -> torch.Tensor:
+        """x_t over windows; detached unless the policy loss trains the representation."""
+        x = self.representation.windows(batch)
+        return x if self.representation.trained_by_policy_loss else x.detach()
+
+    def nll(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """-log pi(a | x) summed over the joints, mean over valid (B, T) steps (the BC term of Eq. student_loss)."""
+        assert action.shape == (*x.shape[:-1], ACTION_DIM), f"action {tuple(action.shape)} for features {tuple(x.shape)}"
+        mean, std = self.policy(x)
+        nll = 0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI
+        return masked_mean(nll.sum(-1), mask)
+
+
+# ---------------------------------------------------------------- observations -> network inputs
+def network_inputs(obs: list[Observation], first: np.ndarray, norm: Normalizer, depth_shape: tuple[int, int]):
+    """Normalised (prop, depth, prev_action) arrays (n, ...) from live observations, exactly as a dataset
+    window gives them (depth through millimetres; a_{t-1} = 0 on an episode's first step, as in training)."""
+    state = np.stack([o.state for o in obs])
+    target = np.stack([o.target for o in obs])
+    assert state.shape[1] == STATE.size, f"state {state.shape}"
+    for o in obs:
+        assert o.depth is not None and o.depth.shape == tuple(depth_shape), (
+            f"the student needs depth {depth_shape}, got {None if o.depth is None else o.depth.shape} (render depth?)"
+        )
+    depth = depth_unit(depth_to_mm(np.stack([o.depth for o in obs])))
+    prev = norm.action(STATE.get(state, "prev_action"))
+    prev[np.asarray(first, bool)] = 0.0
+    return norm.prop(state, target), depth, prev.astype(np.float32)
+
+
+def to_joint_targets(mean: torch.Tensor, norm: Normalizer) -> np.ndarray:
+    """Normalised policy means (n, A) -> absolute joint targets (n, 29) for the PD controllers."""
+    a = mean.detach().cpu().numpy().clip(-NORM_CLIP, NORM_CLIP)
+    return (a * norm.action_std + norm.action_mean).astype(np.float64)
+
+
+class StudentBatchPolicy:
+    """The student behind :class:`dwmp_data.vec_rollout.BatchPolicy`: one batched forward pass for
+    every env slot that acts this step; each slot carries its own recurrent state."""
+
+    def __init__(self, student: Student, norm: Normalizer, slots: int, device: str = "cpu"):
+        self.student, self.norm, self.device = student.eval(), norm, torch.device(device)
+        self.policy_id = f"student/{student.cfg.representation}"
+        self.states: list[State] = [{} for _ in range(slots)]
+        self.first = np.ones(slots, bool)
+
+    def reset(self, slot: int, scene: SceneRecord, seed: int) -> None:
+        self.states[slot] = self.student.representation.initial_state(1, self.device)
+        self.first[slot] = True
+
+    @torch.inference_mode()
+    def act(self, slots: list[int], obs: list[Observation]) -> np.ndarray:
+        prop, depth, prev = network_inputs(obs, self.first[slots], self.norm, self.student.depth_shape)
+        t = lambda x: torch.from_numpy(x).to(self.device)
+        keys = list(self.states[slots[0]])
+        state = {k: torch.cat([self.states[s][k] for s in slots]) for k in keys}
+        x, new = self.student.representation.step(state, t(prop), t(depth), t(prev))
+        for i, s in enumerate(slots):
+            self.states[s] = {k: new[k][i : i + 1] for k in keys}
+        self.first[slots] = False
+        mean, _ = self.student.policy(x)
+        return to_joint_targets(mean, self.norm)
+
+
+class StudentPolicy:
+    """The student as a :class:`dwmp_data.policy.Policy` (``dwmp eval``, ``dwmp collect``): one env."""
+
+    def __init__(self, student: Student, norm: Normalizer, device: str = "cpu"):
+        self._batch = StudentBatchPolicy(student, norm, 1, device)
+        self.policy_id = self._batch.policy_id
+
+    def reset(self, scene: SceneRecord, seed: int) -> None:
+        self._batch.reset(0, scene, seed)
+
+    def act(self, obs: Observation) -> np.ndarray:
+        a = self._batch.act([0], [obs])[0]
+        assert a.shape == (ACTION.size,)
+        return a
+
+    @property
+    def gait_phase(self) -> None:
+        return None  # the student carries the env's own clock, never a teacher's
+
+
+def build_student(cfg: StudentConfig, model: WorldModel | None, channels: tuple[int, ...], depth_shape) -> Student:
+    """The student of ``cfg.representation`` on ``model`` (None for raw)."""
+    if cfg.model_kind is None:
+        assert model is None, "the raw representation has no world model"
+        return Student(cfg, RawFeatures(cfg, channels, depth_shape))
+    assert model is not None and model.kind == cfg.model_kind, f"{cfg.representation} reads a {cfg.model_kind} model"
+    return Student(cfg, WorldModelFeatures(model, drop_koopman=cfg.representation == "dwmp-nokoopman"))
+
+
+STUDENT_FORMAT = "dwmp-student-v1"
+BEST, LAST = "best.pt", "last.pt"
+
+
+def student_file(path: Path | str, which: str = "best") -> Path:
+    """A run directory's ``best.pt`` (falling back to ``last.pt`` before the first evaluation) or ``last.pt``."""
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    assert which in ("best", "last"), which
+    return path / BEST if which == "best" and (path / BEST).exists() else path / LAST
+
+
+def load_student(path: Path | str, which: str = "best", device: str = "cpu") -> tuple[Student, Normalizer, dict]:
+    """(student in eval mode, normaliser, checkpoint) from a ``dwmp finetune-student`` run (or a .pt file)."""
+    from dwmp_data.spec import wire_signature
+    from dwmp_models.checkpoint import CheckpointError, read_checkpoint
+    from dwmp_models.config import WorldModelConfig
+    from dwmp_models.factory import build_world_model
+
+    f = student_file(path, which)
+    ck = read_checkpoint(f, STUDENT_FORMAT, "dwmp student checkpoint", "train one with `dwmp finetune-student`")
+    depth_shape = tuple(ck["depth_shape"])
+    if ck.get("wire") != wire_signature(depth_shape):
+        raise CheckpointError(f"{f} was trained on another observation wire format ({ck.get('wire')}); retrain it")
+    cfg = StudentConfig(**ck["student_config"])
+    wm = ck.get("world_model_config")
+    model = build_world_model(WorldModelConfig.from_dict(wm)) if wm is not None else None
+    student = build_student(cfg, model, tuple(ck["channels"]), depth_shape)
+    try:
+        student.load_state_dict(ck["student"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{f}: weights do not match its config ({str(e).splitlines()[0][:200]})") from None
+    return student.to(device).eval(), Normalizer.from_dict(ck["normalizer"]), ck

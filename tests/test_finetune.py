@@ -1,0 +1,212 @@
+"""Algorithm 1 end to end on tiny real data: rollouts in the real simulator labelled by the teacher,
+the student dataset, world-model adaptation with frozen transitions, evaluation, exact resume."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from dwmp_data.errors import DwmpError
+from dwmp_models.config import EvalConfig, FinetuneConfig, PretrainConfig, StudentConfig, WorldModelConfig
+
+FAMILIES = ("ceil", "narrow")
+TINY = FinetuneConfig(
+    iterations=2,
+    episodes_per_iter=2,
+    envs=2,
+    threads=2,
+    wm_steps=2,
+    policy_steps=3,
+    batch=4,
+    seq_len=6,
+    burn_in=2,
+    buffer_frames=10_000,
+    max_episode_s=0.6,
+    eval_every=2,
+    eval_episodes=1,
+    policy_windows=8,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_wm(tiny_dataset, tmp_path_factory):
+    """A dual world model pretrained for a few steps on the tiny teacher dataset."""
+    from dwmp_models.pretrain import pretrain
+
+    out = tmp_path_factory.mktemp("wm") / "wm"
+    mcfg = WorldModelConfig(latent_dim=4, deter_dim=16, hidden=16, channels=(4, 8, 8, 8))
+    pretrain(
+        tiny_dataset,
+        out,
+        mcfg,
+        PretrainConfig(steps=2, batch=2, seq_len=8, val_every=2, ckpt_every=2),
+        EvalConfig(context=2, horizon=2, windows=2),
+        log=lambda *_: None,
+    )
+    return out
+
+
+def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False):
+    from dwmp_models.finetune import finetune_student
+
+    return finetune_student(
+        tiny_dataset,
+        wm,
+        out,
+        cfg,
+        StudentConfig(representation=representation, hidden=32),
+        FAMILIES,
+        resume=resume,
+        log=lambda *_: None,
+    )
+
+
+def test_finetune_runs_algorithm_1_and_keeps_the_transitions_frozen(tiny_dataset, tiny_wm, tmp_path):
+    from dwmp_data.dataset_check import validate
+    from dwmp_data.features import TEACHER_ACTION_KEY
+    from dwmp_data.lerobot_io import read_info
+    from dwmp_models.checkpoint import load_world_model
+    from dwmp_models.student import load_student
+
+    out = tmp_path / "run"
+    summary = _run(tiny_dataset, tiny_wm, out)
+    assert summary["iteration"] == 2 and summary["best"]["iteration"] == 2
+    rows = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    for r in rows:
+        assert r["env_steps"] > 0 and np.isfinite(r["bc_teacher"]) and np.isfinite(r["val_depth_mse"])
+    assert "bc_student" in rows[1] and "wm_loss" in rows[1]
+    ev = summary["best"]["eval"]
+    assert set(ev) == {"seen", "unseen"} and set(ev["seen"]) == set(FAMILIES)
+    # the student's episodes are a LeRobot dataset with the teacher's labels beside the executed actions
+    ds = out / "student_dataset"
+    info = read_info(ds)
+    assert info["total_episodes"] == 4 and TEACHER_ACTION_KEY in info["features"]
+    assert not validate(ds)
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    item = LeRobotDataset("local/student_dataset", root=ds)[0]
+    assert item[TEACHER_ACTION_KEY].shape == (29,) and not torch.equal(item[TEACHER_ACTION_KEY], item["action"])
+    # encoders adapted, transitions (K, GRU, prior) exactly as pretrained
+    student, _, _ = load_student(out, "last")
+    wm, _, _ = load_world_model(tiny_wm)
+    adapted = dict(student.representation.model.named_parameters())
+    frozen = {id(p) for p in wm.transition_parameters()}
+    for name, p in wm.named_parameters():
+        same = torch.equal(p, adapted[name])
+        assert same if id(p) in frozen else True, name
+    assert any(not torch.equal(p, adapted[n]) for n, p in wm.named_parameters() if id(p) not in frozen)
+
+
+def test_resume_continues_to_the_same_result(tiny_dataset, tiny_wm, tmp_path):
+    from dwmp_data.dataset_check import content_hash
+    from dwmp_models.student import load_student
+
+    cfg = replace(TINY, iterations=3, eval_every=3)
+    _run(tiny_dataset, tiny_wm, tmp_path / "full", cfg)
+    _run(tiny_dataset, tiny_wm, tmp_path / "part", replace(cfg, iterations=1))
+    _run(tiny_dataset, tiny_wm, tmp_path / "part", cfg, resume=True)
+    a, _, ca = load_student(tmp_path / "full", "last")
+    b, _, cb = load_student(tmp_path / "part", "last")
+    for (n, p), q in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(p, q), n
+    assert ca["history"][-1] == cb["history"][-1]  # the shorter first run also evaluated at its own end (iteration 1)
+    assert content_hash(tmp_path / "full" / "student_dataset") == content_hash(tmp_path / "part" / "student_dataset")
+
+
+def test_bad_inputs_are_refused_before_anything_is_written(tiny_dataset, tiny_wm, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(DwmpError, match="needs a dreamer world model"):
+        _run(tiny_dataset, tiny_wm, out, representation="dreamer")
+    with pytest.raises(DwmpError, match="takes no --world-model"):
+        _run(tiny_dataset, tiny_wm, out, representation="raw")
+    with pytest.raises(DwmpError, match="does not exist"):
+        _run(tmp_path / "nope", tiny_wm, out)
+    with pytest.raises(DwmpError, match="no checkpoint"):
+        _run(tiny_dataset, tmp_path / "no_wm", out)
+    assert not out.exists()
+
+
+def test_cli_finetune_eval_and_onnx_export(tiny_dataset, tiny_wm, tmp_path):
+    """The commands a user runs: finetune-student, eval --policy student:RUN, export-onnx (parity with torch)."""
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from dwmp_models.export import onnx_session
+    from dwmp_models.student import load_student
+
+    run = tmp_path / "student"
+    tiny = [
+        "--iterations",
+        1,
+        "--episodes-per-iter",
+        2,
+        "--envs",
+        2,
+        "--wm-steps",
+        1,
+        "--policy-steps",
+        2,
+        "--policy-windows",
+        8,
+        "--batch",
+        4,
+        "--seq-len",
+        6,
+        "--burn-in",
+        2,
+        "--max-episode-s",
+        0.4,
+        "--eval-episodes",
+        1,
+        "--hidden",
+        32,
+    ]
+    r = CliRunner().invoke(
+        app,
+        [
+            "finetune-student",
+            "--teacher-dataset",
+            str(tiny_dataset),
+            "--world-model",
+            str(tiny_wm),
+            "--out",
+            str(run),
+            "--scenes",
+            "ceil,narrow",
+            *map(str, tiny),
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert (run / "best.pt").exists() and "best eval clean success" in r.output
+    r = CliRunner().invoke(
+        app, ["eval", "--policy", f"student:{run}", "--scenes", "ceil", "--episodes", "1", "--json", str(tmp_path / "e.json")]
+    )
+    assert r.exit_code == 0, r.output
+    ev = json.loads((tmp_path / "e.json").read_text())
+    assert ev["results"][0]["family"] == "ceil" and ev["summary"]["ceil"]["episodes"] == 1
+    r = CliRunner().invoke(app, ["eval", "--policy", f"student:{tmp_path / 'nothing'}", "--episodes", "1"])
+    assert r.exit_code == 2 and "does not exist" in " ".join(r.output.split())  # rich wraps long lines
+
+    onnx_path = tmp_path / "student.onnx"
+    r = CliRunner().invoke(app, ["export-onnx", "--student", str(run), "--out", str(onnx_path)])
+    assert r.exit_code == 0, r.output
+    student, norm, _ = load_student(run)
+    sess = onnx_session(onnx_path)
+    names = [i.name for i in sess.get_inputs()]
+    state = student.representation.initial_state(1)
+    onnx_state = {k: v.numpy() for k, v in state.items()}
+    torch.manual_seed(1)
+    h, w = student.depth_shape
+    for _ in range(4):  # a carried sequence: the recurrent state goes round through the graph
+        obs = {"prop": torch.randn(1, 103), "depth": torch.rand(1, h, w), "prev_action": torch.randn(1, 29)}
+        with torch.no_grad():
+            x, state = student.representation.step(state, obs["prop"], obs["depth"], obs["prev_action"])
+            want = np.clip(student.policy(x)[0].numpy(), -10, 10) * norm.action_std + norm.action_mean
+        got = sess.run(None, {n: obs[n].numpy() if n in obs else onnx_state[n] for n in names})
+        np.testing.assert_allclose(got[0], want, atol=1e-4, rtol=1e-4)
+        onnx_state = dict(zip(list(state), got[1:]))
