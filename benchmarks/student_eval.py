@@ -24,7 +24,7 @@ from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import FAMILIES, SPLITS, make_scene
 from dwmp_data.teachers.teacher import PrivilegedTeacher
 from dwmp_data.vec_rollout import run_episodes
-from dwmp_models.student import StudentBatchPolicy, load_student
+from dwmp_models.student import StudentBatchPolicy, load_student, torch_threads
 
 #: The paper's Table III (success per family: ceil, bar, narrow, mbar, mceilbar).
 PAPER = {
@@ -76,7 +76,8 @@ def main() -> None:
         name, _, run = spec.partition("=")
         t0 = time.perf_counter()
         student, norm, ck = load_student(Path(run))
-        eps = run_episodes(StudentBatchPolicy(student, norm, args.envs), items, env_cfg, args.envs, 2)
+        with torch_threads(1):
+            eps = run_episodes(StudentBatchPolicy(student, norm, args.envs), items, env_cfg, args.envs, 2)
         res = [EpisodeResult.of(e.meta) for e in eps]
         rows[name], walls[name] = table_of(res), time.perf_counter() - t0
         meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"

@@ -29,7 +29,7 @@ from dwmp_data.teachers.teacher import PrivilegedTeacher
 from dwmp_data.vec_rollout import run_episodes
 from dwmp_models.checkpoint import load_world_model
 from dwmp_models.config import StudentConfig, WorldModelConfig
-from dwmp_models.student import StudentBatchPolicy, build_student, load_student
+from dwmp_models.student import StudentBatchPolicy, build_student, load_student, torch_threads
 
 TARGET_RATIO = 0.7
 
@@ -80,7 +80,8 @@ def main() -> None:
 
     def timed(policy, labels=None):
         t0 = time.perf_counter()
-        eps = run_episodes(policy, items, env_cfg, args.envs, args.threads, labeler=labels)
+        with torch_threads(1):  # as dwmp finetune-student rolls out
+            eps = run_episodes(policy, items, env_cfg, args.envs, args.threads, labeler=labels)
         return eps, time.perf_counter() - t0
 
     eps, t_student = timed(StudentBatchPolicy(student, norm, args.envs))

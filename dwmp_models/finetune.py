@@ -61,7 +61,7 @@ from dwmp_models.checkpoint import CheckpointError, dataset_identity, load_world
 from dwmp_models.config import FinetuneConfig, StudentConfig, WorldModelConfig
 from dwmp_models.factory import build_world_model
 from dwmp_models.replay import ReplayBuffer
-from dwmp_models.student import BEST, LAST, STUDENT_FORMAT, Student, StudentBatchPolicy, build_student
+from dwmp_models.student import BEST, LAST, STUDENT_FORMAT, Student, StudentBatchPolicy, build_student, torch_threads
 
 #: Evaluation scenes use their own seeds, far from the training plan's (seed + i).
 EVAL_SEED = 1_000_000
@@ -127,7 +127,8 @@ def rollout(
     envs = min(cfg.envs, len(items))
     policy = StudentBatchPolicy(student, norm, envs, cfg.device)
     labeler = functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking_policy)) if labels else None
-    return run_episodes(policy, items, env_cfg, envs, cfg.threads, labeler=labeler, phase="student")
+    with torch_threads(1):
+        return run_episodes(policy, items, env_cfg, envs, cfg.threads, labeler=labeler, phase="student")
 
 
 # ---------------------------------------------------------------- line 4

@@ -23,6 +23,7 @@ Actions live in normalised units (z-scores of the joint targets); the robot gets
 from __future__ import annotations
 
 import abc
+import contextlib
 import math
 from pathlib import Path
 
@@ -183,6 +184,18 @@ def to_joint_targets(mean: torch.Tensor, norm: Normalizer) -> np.ndarray:
     """Normalised policy means (n, A) -> absolute joint targets (n, 29) for the PD controllers."""
     a = mean.detach().cpu().numpy().clip(-NORM_CLIP, NORM_CLIP)
     return (a * norm.action_std + norm.action_mean).astype(np.float64)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Torch's intra-op threads while lockstep envs run: its OpenMP workers spin after each call and
+    take the cores the env threads step on (one thread measured 0.37 -> 0.49 of the sim-only rate)."""
+    was = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(was)
 
 
 class StudentBatchPolicy:
