@@ -77,7 +77,23 @@ def _listify(cfg: PretrainConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
-def pretrain(
+def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, cfg: PretrainConfig, *args, **kwargs) -> dict:
+    """Train (or continue) a world model; returns the run summary (also written to summary.json).
+
+    Under torchrun the process group is torn down on the way out, whatever happened: a gloo group
+    left to the interpreter's exit can abort a rank ("terminate called without an active exception").
+    """
+    try:
+        return _pretrain(dataset, out, model_cfg, cfg, *args, **kwargs)
+    finally:
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            import torch.distributed as dist
+
+            if dist.is_initialized():
+                dist.destroy_process_group()
+
+
+def _pretrain(
     dataset: Path | str,
     out: Path | str,
     model_cfg: WorldModelConfig,
@@ -87,7 +103,7 @@ def pretrain(
     on_log=None,
     log=print,
 ) -> dict:
-    """Train (or continue) a world model; returns the run summary (also written to summary.json)."""
+    """:func:`pretrain`'s body."""
     dataset, out = Path(dataset), Path(out)
     rank, world = _dist(cfg.device)
     main = rank == 0
