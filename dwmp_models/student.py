@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from dwmp_data.episodes import depth_to_mm
+from dwmp_data.errors import UsageError
 from dwmp_data.sim.env import Observation
 from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, DEPTH_SHAPE, STATE
@@ -171,9 +172,9 @@ def network_inputs(obs: list[Observation], first: np.ndarray, norm: Normalizer, 
     target = np.stack([o.target for o in obs])
     assert state.shape[1] == STATE.size, f"state {state.shape}"
     for o in obs:
-        assert o.depth is not None and o.depth.shape == tuple(depth_shape), (
-            f"the student needs depth {depth_shape}, got {None if o.depth is None else o.depth.shape} (render depth?)"
-        )
+        if o.depth is None or o.depth.shape != tuple(depth_shape):
+            got = "no depth image (drop --no-depth)" if o.depth is None else f"depth {o.depth.shape}"
+            raise UsageError(f"the student sees depth {tuple(depth_shape)}; the environment gives {got}")
     depth = depth_unit(depth_to_mm(np.stack([o.depth for o in obs])))
     prev = norm.action(STATE.get(state, "prev_action"))
     prev[np.asarray(first, bool)] = 0.0

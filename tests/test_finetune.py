@@ -191,6 +191,8 @@ def test_cli_finetune_eval_and_onnx_export(tiny_dataset, tiny_wm, tmp_path):
     assert ev["results"][0]["family"] == "ceil" and ev["summary"]["ceil"]["episodes"] == 1
     r = CliRunner().invoke(app, ["eval", "--policy", f"student:{tmp_path / 'nothing'}", "--episodes", "1"])
     assert r.exit_code == 2 and "does not exist" in " ".join(r.output.split())  # rich wraps long lines
+    r = CliRunner().invoke(app, ["eval", "--policy", f"student:{run}", "--scenes", "ceil", "--episodes", "1", "--no-depth"])
+    assert r.exit_code == 2 and "the student sees depth" in " ".join(r.output.split())
 
     onnx_path = tmp_path / "student.onnx"
     r = CliRunner().invoke(app, ["export-onnx", "--student", str(run), "--out", str(onnx_path)])
