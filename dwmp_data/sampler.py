@@ -146,28 +146,37 @@ def read_dataset_episode(path: Path | str, episode: int, cache_dir: Path | None 
     is read with or stores one in another wire format, and names the valid range for a bad index.
     A student dataset's teacher labels (``action.teacher``) come back as ``teacher_action``.
     """
+    return read_dataset_episodes(path, [episode], cache_dir, log)[0]
+
+
+def read_dataset_episodes(path: Path | str, episodes: list[int], cache_dir: Path | None = None, log=None) -> list[EpisodeData]:
+    """Several episodes of a dataset (as :func:`read_dataset_episode`), checked and opened once."""
     labelled = has_teacher_action(read_info(Path(path)).get("features", {}))
     check_features(Path(path), EPISODE_KEYS + ((TEACHER_ACTION.key,) if labelled else ()))
     store = FrameStore.open(path, Path(cache_dir) if cache_dir else None, log=log)
     rows = {r["episode_index"]: r for r in store.episodes}
-    if episode not in rows:
-        have = f"episodes {_index_ranges(sorted(rows))}" if rows else "no episodes"
-        raise DatasetError(f"{path} has no episode {episode} (it holds {have})")
-    row = rows[episode]
-    sl = slice(row["from"], row["to"])
-    # copies: writable, and independent of the cache's memory maps
-    arrays = {f.field: f.from_store(store.arrays[f.key][sl]) for f in FEATURES + ((TEACHER_ACTION,) if labelled else ())}
-    reward = arrays["reward"]
-    meta = EpisodeMeta(
-        **{
-            **dict.fromkeys(EpisodeMeta.__dataclass_fields__),
-            **episode_meta_of(row),
-            "scene": "",
-            "length": len(reward),
-            "episode_return": float(reward.sum()),
-        }
-    )
-    return EpisodeData(**arrays, meta=meta)
+    columns = FEATURES + ((TEACHER_ACTION,) if labelled else ())
+    out = []
+    for episode in episodes:
+        if episode not in rows:
+            have = f"episodes {_index_ranges(sorted(rows))}" if rows else "no episodes"
+            raise DatasetError(f"{path} has no episode {episode} (it holds {have})")
+        row = rows[episode]
+        sl = slice(row["from"], row["to"])
+        # copies: writable, and independent of the cache's memory maps
+        arrays = {f.field: f.from_store(store.arrays[f.key][sl]) for f in columns}
+        reward = arrays["reward"]
+        meta = EpisodeMeta(
+            **{
+                **dict.fromkeys(EpisodeMeta.__dataclass_fields__),
+                **episode_meta_of(row),
+                "scene": "",
+                "length": len(reward),
+                "episode_return": float(reward.sum()),
+            }
+        )
+        out.append(EpisodeData(**arrays, meta=meta))
+    return out
 
 
 def episode_key(row: dict) -> int:

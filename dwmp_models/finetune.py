@@ -47,9 +47,9 @@ from dwmp_data.collect import CollectPlan, PlanItem
 from dwmp_data.episodes import EpisodeData
 from dwmp_data.errors import DatasetError, ExistsError, MissingError, UsageError
 from dwmp_data.features import DEPTH_KEY, MODEL_KEYS, TEACHER_ACTION_KEY
-from dwmp_data.lerobot_io import EpisodeWriter, episode_table, read_info
+from dwmp_data.lerobot_io import EpisodeWriter, episode_table
 from dwmp_data.rollout import EpisodeResult, summarise
-from dwmp_data.sampler import FrameStore, WindowSampler, read_dataset_episode
+from dwmp_data.sampler import FrameStore, WindowSampler, read_dataset_episodes
 from dwmp_data.signals import StopRequest
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import SPLITS
@@ -356,9 +356,10 @@ def finetune_student(
         log=log,
         teacher_action=True,
     )
-    written = {int(r["plan_index"]) for r in episode_table(student_dataset)} if resume else set()
+    rows = {int(r["plan_index"]): r["episode_index"] for r in episode_table(student_dataset)} if resume else {}
+    written = set(rows)
     if resume:  # after the writer rolled a killed dataset back to its last checkpoint
-        _refill(buffer, student_dataset, ck["buffer_episodes"], log)
+        _refill(buffer, student_dataset, rows, ck["buffer_episodes"], log)
         _set_rng(ck["rng"], teacher, buffer)
         log(f"resuming {out} at iteration {start} ({len(buffer)} episodes back in D_student)")
     out.mkdir(parents=True, exist_ok=True)
@@ -495,18 +496,16 @@ def _load_resume(path: Path, settings: dict, identity: str) -> dict:
     return ck
 
 
-def _refill(buffer: ReplayBuffer, dataset: Path, plan_indices: list[int], log) -> None:
-    """Rebuild D_student from the run's dataset: the episodes the checkpoint's buffer held, in order."""
-    rows = {int(r["plan_index"]): r["episode_index"] for r in episode_table(dataset)}
+def _refill(buffer: ReplayBuffer, dataset: Path, rows: dict[int, int], plan_indices: list[int], log) -> None:
+    """Rebuild D_student from the run's dataset (``rows``: plan index -> episode index): the episodes the
+    checkpoint's buffer held, in order."""
     missing = [i for i in plan_indices if i not in rows]
     if missing:
         raise CheckpointError(
             f"--resume: {dataset} lacks {len(missing)} episode(s) of the replay buffer (e.g. plan {missing[0]})"
         )
-    for i in plan_indices:
-        buffer.add(read_dataset_episode(dataset, rows[i], log=log))
-    if read_info(dataset).get("total_episodes", 0) < len(plan_indices):
-        raise CheckpointError(f"--resume: {dataset} holds fewer episodes than the checkpoint's buffer")
+    for ep in read_dataset_episodes(dataset, [rows[i] for i in plan_indices], log=log):
+        buffer.add(ep)
 
 
 def _truncate(path: Path, iteration: int) -> None:
