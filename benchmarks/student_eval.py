@@ -19,9 +19,9 @@ from pathlib import Path
 import _record
 
 from dwmp_data.collect import PlanItem
-from dwmp_data.rollout import EpisodeResult, run_episode, summarise
-from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
-from dwmp_data.sim.scenes import FAMILIES, SPLITS, make_scene
+from dwmp_data.rollout import EpisodeResult, evaluate, summarise
+from dwmp_data.sim.env import EnvConfig
+from dwmp_data.sim.scenes import FAMILIES, SPLITS
 from dwmp_data.teachers.teacher import PrivilegedTeacher
 from dwmp_data.vec_rollout import run_episodes
 from dwmp_models.student import StudentBatchPolicy, load_student, torch_threads
@@ -37,7 +37,8 @@ PAPER = {
 
 
 def scenes(episodes: int, seed: int, difficulty: float) -> list[PlanItem]:
-    """``episodes`` scenes per family and split; scene seed ``seed + k`` (as ``dwmp eval`` numbers them)."""
+    """``episodes`` scenes per family and split; scene seed ``seed + k``: the scenes ``rollout.evaluate``
+    (the teacher's row) runs, as plan items for the students' lockstep envs."""
     items = []
     for split in SPLITS:
         for fam in FAMILIES:
@@ -66,9 +67,11 @@ def main() -> None:
     rows, walls = {}, {}
 
     t0 = time.perf_counter()
-    env, teacher, res = G1ObstacleEnv(env_cfg), PrivilegedTeacher(), []
-    for it in items:
-        res.append(run_episode(env, teacher, make_scene(it.family, it.split, it.seed, it.difficulty), it.seed))
+    res = [
+        r
+        for split in SPLITS
+        for r in evaluate(PrivilegedTeacher(), list(FAMILIES), split, args.episodes, args.seed, args.difficulty, env_cfg)
+    ]
     rows["teacher"], walls["teacher"] = table_of(res), time.perf_counter() - t0
     meta = {"teacher": "privileged teacher (fastsac), exploration 0"}
 

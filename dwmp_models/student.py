@@ -35,9 +35,11 @@ from dwmp_data.episodes import depth_to_mm
 from dwmp_data.errors import UsageError
 from dwmp_data.sim.env import Observation
 from dwmp_data.sim.scenes import SceneRecord
-from dwmp_data.spec import ACTION, DEPTH_SHAPE, STATE
+from dwmp_data.spec import ACTION, DEPTH_SHAPE, STATE, wire_signature
 from dwmp_models.batch import ACTION_DIM, NORM_CLIP, PROP_DIM, Batch, Normalizer, depth_unit
-from dwmp_models.config import StudentConfig
+from dwmp_models.checkpoint import CheckpointError, read_checkpoint
+from dwmp_models.config import StudentConfig, WorldModelConfig
+from dwmp_models.factory import build_world_model
 from dwmp_models.layers import ConvEncoder, gaussian_params, masked_mean, mlp
 from dwmp_models.world_model import State, WorldModel
 
@@ -201,27 +203,29 @@ def torch_threads(n: int):
 
 class StudentBatchPolicy:
     """The student behind :class:`dwmp_data.vec_rollout.BatchPolicy`: one batched forward pass for
-    every env slot that acts this step; each slot carries its own recurrent state."""
+    every env slot that acts this step. The slots' recurrent states live in one tensor per state key
+    (slot-major), gathered and written back by index: no per-slot work on the control-step path."""
 
     def __init__(self, student: Student, norm: Normalizer, slots: int, device: str = "cpu"):
         self.student, self.norm, self.device = student.eval(), norm, torch.device(device)
         self.policy_id = f"student/{student.cfg.representation}"
-        self.states: list[State] = [{} for _ in range(slots)]
+        self._initial = student.representation.initial_state(1, self.device)
+        self.state: State = {k: v.repeat(slots, *([1] * (v.dim() - 1))) for k, v in self._initial.items()}
         self.first = np.ones(slots, bool)
 
     def reset(self, slot: int, scene: SceneRecord, seed: int) -> None:
-        self.states[slot] = self.student.representation.initial_state(1, self.device)
+        for k, v in self._initial.items():
+            self.state[k][slot] = v[0]
         self.first[slot] = True
 
     @torch.inference_mode()
     def act(self, slots: list[int], obs: list[Observation]) -> np.ndarray:
         prop, depth, prev = network_inputs(obs, self.first[slots], self.norm, self.student.depth_shape)
         t = lambda x: torch.from_numpy(x).to(self.device)
-        keys = list(self.states[slots[0]])
-        state = {k: torch.cat([self.states[s][k] for s in slots]) for k in keys}
-        x, new = self.student.representation.step(state, t(prop), t(depth), t(prev))
-        for i, s in enumerate(slots):
-            self.states[s] = {k: new[k][i : i + 1] for k in keys}
+        idx = torch.as_tensor(slots, device=self.device)
+        x, new = self.student.representation.step({k: v[idx] for k, v in self.state.items()}, t(prop), t(depth), t(prev))
+        for k, v in new.items():
+            self.state[k][idx] = v
         self.first[slots] = False
         mean, _ = self.student.policy(x)
         return to_joint_targets(mean, self.norm)
@@ -271,11 +275,6 @@ def student_file(path: Path | str, which: str = "best") -> Path:
 
 def load_student(path: Path | str, which: str = "best", device: str = "cpu") -> tuple[Student, Normalizer, dict]:
     """(student in eval mode, normaliser, checkpoint) from a ``dwmp finetune-student`` run (or a .pt file)."""
-    from dwmp_data.spec import wire_signature
-    from dwmp_models.checkpoint import CheckpointError, read_checkpoint
-    from dwmp_models.config import WorldModelConfig
-    from dwmp_models.factory import build_world_model
-
     f = student_file(path, which)
     ck = read_checkpoint(f, STUDENT_FORMAT, "dwmp student checkpoint", "train one with `dwmp finetune-student`")
     depth_shape = tuple(ck["depth_shape"])

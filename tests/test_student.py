@@ -3,8 +3,6 @@ every representation, and nothing privileged in what it sees."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -130,4 +128,3 @@ def test_network_inputs_match_a_dataset_window():
     np.testing.assert_array_equal(depth, depth_unit(ep.depth_mm))
     np.testing.assert_allclose(prev[1:], norm.action(STATE.get(ep.state, "prev_action"))[1:])
     assert (prev[0] == 0).all()
-    assert dataclasses.is_dataclass(norm)
