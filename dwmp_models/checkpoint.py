@@ -74,9 +74,22 @@ def read_checkpoint(path: Path | str, fmt: str, what: str, hint: str) -> dict:
     return ck
 
 
+def check_model_recipe(model_config: dict, f: Path | str) -> None:
+    """CheckpointError for a model whose architecture changed since the checkpoint was written, so that
+    its weights cannot mean what they meant: the Dreamer baseline before its DreamerV3 recipe (Gaussian
+    latents, no symlog, reward one step early) has no ``dreamer_classes`` in its config."""
+    if model_config.get("kind") == "dreamer" and "dreamer_classes" not in model_config:
+        raise CheckpointError(
+            f"{f} holds the Dreamer baseline of an older dwmp (Gaussian latents, no symlog, reward predicted one step "
+            "early); today's baseline is DreamerV3-style (categorical latents), so its weights do not fit: retrain it "
+            "with `dwmp pretrain --model dreamer`"
+        )
+
+
 def load_checkpoint(path: Path | str) -> dict:
     f = checkpoint_file(path)
     ck = read_checkpoint(f, FORMAT, "dwmp world-model checkpoint", f"train one with `dwmp pretrain --out {Path(path)}`")
+    check_model_recipe(ck.get("model_config", {}), f)
     cfg = WorldModelConfig.from_dict(ck["model_config"])
     if ck.get("wire") != wire_signature(cfg.depth_shape):
         raise CheckpointError(

@@ -46,13 +46,29 @@ def check_choice(value: str, choices: tuple[str, ...], what: str) -> None:
 class WorldModelConfig:
     """All world-model hyperparameters; stored in every checkpoint.
 
-    ``latent_dim`` sizes both the Koopman latent d_k and the stochastic state (the paper's 2/8/16).
-    The Koopman and RSSM configs are derived from it (:meth:`koopman`, :meth:`rssm`) and have no
-    defaults of their own.
+    ``latent_dim`` sizes the stochastic state (the paper's 2/8/16), ``koopman_dim`` the Koopman
+    latent d_k. The Koopman and RSSM configs are derived from these fields (:meth:`koopman`,
+    :meth:`rssm`) and have no defaults of their own. :meth:`from_dict` reads checkpoints written
+    before a field existed as what they were (see ``LEGACY``).
     """
 
     kind: str = setting("dwmp", "dwmp (Koopman + DepthDreamer) | dreamer (one RSSM on proprio+depth) | vae (per-frame).")
-    latent_dim: int = setting(16, "Koopman latent d_k and stochastic state size (the paper uses 2, 8, 16).", min=1)
+    latent_dim: int = setting(16, "Stochastic state size of the RSSM (the paper uses 2, 8, 16).", min=1)
+    koopman_dim: int = setting(
+        64, "Koopman latent d_k: phi lifts the 103-d proprioception into it (default chosen by measurement, RESULTS.md).", min=1
+    )
+    koopman_stable: bool = setting(
+        True, "K = W / max(1, ||W||_2): rho(K) <= 1 by construction (--no-koopman-stable: the paper's free K)."
+    )
+    koopman_control: bool = setting(
+        True, "Koopman with control, z_{t+1} = K z_t + B a_t (--no-koopman-control: the paper's autonomous z_{t+1} = K z_t)."
+    )
+    koopman_state_inclusive: bool = setting(
+        True, "Lift to [o, phi(o)] with psi the projection onto o (EDMD's dictionary holds the state); off: phi compresses o."
+    )
+    koopman_scale_invariant: bool = setting(
+        True, "Divide the latent-linearity terms by the latent's mean square, so z cannot lower them by shrinking."
+    )
     deter_dim: int = setting(128, "GRU recurrent state size.", min=1)
     hidden: int = setting(128, "Width of every MLP.", min=8)
     channels: tuple[int, ...] = setting(
@@ -66,10 +82,30 @@ class WorldModelConfig:
     exp_clip: float = setting(
         4.0, "The OFTL's exp(x) is clamped at exp(exp_clip) (inputs are z-scores clipped to +-10).", min=0.0
     )
-    beta: float = setting(1.0, "KL weight beta.", min=0.0)
+    beta: float = setting(1.0, "KL weight beta (dwmp, vae; the dreamer uses --dreamer-dyn-scale / --dreamer-rep-scale).", min=0.0)
     free_nats: float = setting(1.0, "KL free nats (0: none).", min=0.0)
-    kl_balance: float = setting(0.8, "Share of the KL gradient training the prior (0.5: plain KL).", min=0.0, max=1.0)
+    kl_balance: float = setting(
+        0.8,
+        "Share of the KL gradient training the prior (0.5: plain KL; dwmp only, the dreamer derives its own).",
+        min=0.0,
+        max=1.0,
+    )
     w_reward: float = setting(1.0, "Weight of the reward-prediction error in L_rssm (dwmp, dreamer).", min=0.0)
+    dreamer_classes: int = setting(
+        16,
+        "dreamer: classes per categorical latent; its stochastic state is --latent-dim one-hot groups of this many "
+        "(DreamerV3: 32 x 32).",
+        min=2,
+    )
+    dreamer_dyn_scale: float = setting(
+        0.5, "dreamer: weight of the dynamics KL(sg(q) || p) that trains the prior (DreamerV3's 0.5; replaces --beta).", min=0.0
+    )
+    dreamer_rep_scale: float = setting(
+        0.1,
+        "dreamer: weight of the representation KL(q || sg(p)) that regularises the posterior (DreamerV3's 0.1; "
+        "replaces --kl-balance).",
+        min=0.0,
+    )
     alpha_vis: float = setting(1.0, "alpha_vis in L_world = L_koopman + alpha_vis * L_rssm.", min=0.0)
     koopman_grad_from_vis: bool = setting(
         False, "Let L_rssm shape the Koopman latent through its action input (off: the paper's detached latent)."
@@ -87,31 +123,42 @@ class WorldModelConfig:
             raise UsageError(f"depth_shape must be (H, W), got {self.depth_shape}")
 
     def koopman(self) -> KoopmanConfig:
-        from dwmp_models.batch import PROP_DIM
+        from dwmp_models.batch import ACTION_DIM, PROP_DIM
         from dwmp_models.koopman import KoopmanConfig
 
         return KoopmanConfig(
             input_dim=PROP_DIM,
-            latent_dim=self.latent_dim,
+            latent_dim=self.koopman_dim,
             hidden=self.hidden,
             layers=self.koopman_layers,
             pred_horizon=self.pred_horizon,
             w_pred=self.w_pred,
             exp_clip=self.exp_clip,
+            stable=self.koopman_stable,
+            scale_invariant=self.koopman_scale_invariant,
+            control_dim=ACTION_DIM if self.koopman_control else 0,
+            state_inclusive=self.koopman_state_inclusive,
         )
 
     def rssm(self) -> RSSMConfig:
+        """The RSSM core's config. dwmp and vae: a diagonal Gaussian s of ``latent_dim`` and the KL weighed by
+        ``beta`` / ``kl_balance``. dreamer: ``latent_dim`` categoricals of ``dreamer_classes`` classes, and
+        beta / kl_balance derived from DreamerV3's two scales (the core's loss is beta * 2 (b dyn + (1 - b) rep),
+        so dyn_scale = 2 beta b and rep_scale = 2 beta (1 - b))."""
         from dwmp_models.depth_dreamer import RSSMConfig
 
+        dreamer = self.kind == "dreamer"
+        dyn, rep = self.dreamer_dyn_scale, self.dreamer_rep_scale
         return RSSMConfig(
             stoch=self.latent_dim,
             deter=self.deter_dim,
             hidden=self.hidden,
             channels=tuple(self.channels),
-            beta=self.beta,
+            beta=(dyn + rep) / 2 if dreamer else self.beta,
             free_nats=self.free_nats,
-            kl_balance=self.kl_balance,
+            kl_balance=(dyn / (dyn + rep) if dyn + rep > 0 else 0.5) if dreamer else self.kl_balance,
             w_reward=self.w_reward,
+            classes=self.dreamer_classes if dreamer else 0,
         )
 
     def to_dict(self) -> dict:
@@ -123,11 +170,21 @@ class WorldModelConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise UsageError(f"checkpoint model config has unknown fields {unknown} (written by a newer dwmp?)")
-        d = dict(d)
+        d = {**{k: f(d) for k, f in LEGACY.items() if k not in d}, **d}
         for k in ("channels", "depth_shape"):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
+
+
+#: Fields added after checkpoints were written, and the value an older checkpoint meant by their absence.
+LEGACY = {
+    "koopman_dim": lambda d: d.get("latent_dim", 16),  # d_k was tied to the stochastic size
+    "koopman_stable": lambda d: False,
+    "koopman_control": lambda d: False,
+    "koopman_scale_invariant": lambda d: False,
+    "koopman_state_inclusive": lambda d: False,
+}
 
 
 @dataclass(frozen=True)
@@ -138,7 +195,9 @@ class PretrainConfig:
     batch: int = setting(32, "Windows per step (per process under torchrun).", min=1)
     seq_len: int = setting(32, "Window length T in steps.", min=2)
     lr: float = setting(3e-4, "Adam learning rate.", min=0.0)
-    grad_clip: float = setting(100.0, "Clip the gradient norm at this before every step.", min=0.0)
+    grad_clip: float = setting(
+        100.0, "Clip each module's gradient norm at this before every step (dwmp: Koopman and visual model separately).", min=0.0
+    )
     seed: int = setting(0, "Seed for weights and window sampling (same seed, same run).", min=0)
     val_every: int = setting(500, "Validate on held-out episodes every N steps.", min=1)
     ckpt_every: int = setting(500, "Write the checkpoint every N steps (and on Ctrl-C).", min=1)
@@ -225,8 +284,13 @@ class FinetuneConfig:
         512, "Windows encoded once per iteration for the policy updates (a world model's features change only in line 5).", min=1
     )
     batch: int = setting(32, "Windows per update.", min=1)
-    seq_len: int = setting(16, "Window length T; the first --burn-in steps only warm the recurrent state.", min=2)
-    burn_in: int = setting(8, "Steps of each window that carry the recurrent state but take no loss.", min=0)
+    seq_len: int = setting(32, "Window length T; the first --burn-in steps only warm the recurrent state.", min=2)
+    burn_in: int = setting(
+        24,
+        "Steps of each window that carry the recurrent state but take no loss: after 24, windowed features are within "
+        "~2 % (median) of the streamed ones the deployed policy sees (eval-wm's drift line; RESULTS.md).",
+        min=0,
+    )
     teacher_share: float = setting(
         0.5, "Share of each policy batch drawn from D_teacher (the rest: relabelled D_student).", min=0.0, max=1.0
     )

@@ -8,7 +8,11 @@ with z^prop_t = phi(o^prop_t) and z^vis_t = [s_t, h_t] (the posterior's stochast
 at control time, and the recurrent state: DreamerV3's model state).
 
 By default the visual loss does not reach the Koopman encoder (its latent is defined by its own
-linear-prediction objective); ``koopman_grad_from_vis`` lets it.
+linear-prediction objective); ``koopman_grad_from_vis`` lets it. The two modules' gradients are
+clipped separately (:meth:`clip_groups`): under one global norm the pixel-summed depth loss's
+spikes shrank the Koopman steps. With the latent detached the two losses have disjoint parameters,
+so under Adam (invariant to a loss's scale, per parameter) alpha_vis changes nothing: it weighs the
+two objectives only where they share parameters, i.e. with ``koopman_grad_from_vis``.
 
 Open-loop imagination observes ``context`` steps, then advances the Koopman latent with K alone
 and rolls the RSSM prior with it: no observation of either modality enters after the context.
@@ -31,7 +35,7 @@ class DualWorldModel(SequenceWorldModel):
     def __init__(self, cfg: WorldModelConfig):
         super().__init__(cfg)
         self.koopman = KoopmanModel(cfg.koopman())
-        self.visual = DepthDreamer(cfg.rssm(), action_dim=cfg.latent_dim, depth_shape=cfg.depth_shape)
+        self.visual = DepthDreamer(cfg.rssm(), action_dim=self.koopman.latent_dim, depth_shape=cfg.depth_shape)
 
     @property
     def feature_dim(self) -> int:
@@ -41,7 +45,7 @@ class DualWorldModel(SequenceWorldModel):
         return z if self.cfg.koopman_grad_from_vis else z.detach()
 
     def forward(self, batch: Batch):
-        lk, terms, z = self.koopman.loss(batch.prop, batch.mask)
+        lk, terms, z = self.koopman.loss(batch.prop, batch.mask, batch.action if self.koopman.controlled else None)
         lv, vterms, _ = self.visual.loss(batch.depth, batch.reward, batch.mask, shift_actions(self._action_signal(z)))
         terms.update(vterms)
         loss = lk + self.cfg.alpha_vis * lv
@@ -58,13 +62,17 @@ class DualWorldModel(SequenceWorldModel):
     @torch.no_grad()
     def rollout(self, start: dict, horizon: int, actions: torch.Tensor | None = None) -> dict:
         """Prior only, ``horizon`` steps from the states ``start`` (B, ...) with the Koopman latent
-        advanced by K: the step after z_t is driven by z_t, then K z_t, ... (``actions`` unused)."""
+        advanced by K: the step after z_t is driven by z_t, then K z_t, ... Koopman with control is
+        fed ``actions`` (B, horizon, A) = a_t .. a_{t+K-1} (z_{t+1} = K z_t + B a_t); else they are unused."""
+        if self.koopman.controlled:
+            assert actions is not None and actions.shape[1] == horizon, "Koopman with control imagines with the logged actions"
+        K = self.koopman.operator()
         zk = [start["z"]]  # z^prop_t: the action signal of the first imagined step
-        for _ in range(horizon - 1):
-            zk.append(self.koopman.advance(zk[-1]))
-        signal = torch.stack(zk, 1)
+        for i in range(horizon):
+            zk.append(self.koopman.step(zk[-1], actions[:, i] if self.koopman.controlled else None, K))
+        signal = torch.stack(zk[:-1], 1)
         im = self.visual.rssm.imagine(start["h"], start["s"], signal)
-        return {"h": im["h"], "s": im["s"], "z": self.koopman.advance(signal)}  # z^prop_{t+1..t+K}
+        return {"h": im["h"], "s": im["s"], "z": torch.stack(zk[1:], 1)}  # z^prop_{t+1..t+K}
 
     @torch.no_grad()
     def decode(self, state: dict) -> dict:
@@ -89,10 +97,13 @@ class DualWorldModel(SequenceWorldModel):
         return x, {"h": h, "s": s, "z_prev": z}
 
     def transition_modules(self) -> list:
-        return [self.koopman.K, self.visual.rssm.inp, self.visual.rssm.gru, self.visual.rssm.prior_net]
+        return [*self.koopman.dynamics_parameters(), self.visual.rssm.inp, self.visual.rssm.gru, self.visual.rssm.prior_net]
 
-    def prop_prediction_error(self, prop, mask, horizons):
-        return self.koopman.predict_error(prop, mask, horizons)
+    def clip_groups(self) -> dict:
+        return {"koopman": list(self.koopman.parameters()), "visual": list(self.visual.parameters())}
+
+    def prop_prediction_error(self, prop, mask, horizons, action=None):
+        return self.koopman.predict_error(prop, mask, horizons, action if self.koopman.controlled else None)
 
     def spectrum(self) -> dict:
         return self.koopman.spectrum()

@@ -3,7 +3,8 @@
 One graph takes the carried recurrent state and this step's observations and returns the policy
 input x_t plus the new state, so a robot runs both world models in a single onnxruntime call
 (torch's per-op overhead at batch 1 is ~10x the arithmetic of these small networks).
-Inputs: ``h`` (1, deter), ``s`` (1, stoch), ``z_prev`` (1, d_k; dwmp), ``prop`` (1, P) normalised,
+Inputs: ``h`` (1, deter), ``s`` (1, stoch; dreamer: its categoricals' probabilities flattened,
+latent_dim * classes), ``z_prev`` (1, d_k; dwmp), ``prop`` (1, P) normalised,
 ``depth`` (1, H, W) in [0, 1], ``prev_action`` (1, A) normalised (dreamer). Outputs: ``x``, ``h``,
 ``s`` (and ``z_prev`` for dwmp). The per-frame VAE carries no state: its graph takes ``prop`` and
 ``depth`` only (inputs a model does not use are left out of the graph; feed by the returned names).

@@ -151,7 +151,7 @@ def update_world_model(model, buffer: ReplayBuffer, norm: Normalizer, opt, cfg: 
         loss, terms = model(Batch.from_windows(buffer.sample(cfg.batch), norm, device))
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.encoder_parameters(), cfg.grad_clip)
+        model.clip_grad_norms(cfg.grad_clip, only=model.encoder_parameters())
         opt.step()
         for k, v in terms.items():
             acc[f"wm_{k}"] = acc.get(f"wm_{k}", 0.0) + float(v.detach()) / cfg.wm_steps

@@ -1,5 +1,6 @@
 """Small building blocks shared by every world model: MLPs, the depth conv encoder/decoder,
-diagonal Gaussians and their KL. One home each, so the models read like their equations."""
+diagonal Gaussians and their KL, one-hot categoricals (DreamerV3's latents) and theirs, symlog,
+and the mask of valid depth pixels. One home each, so the models read like their equations."""
 
 from __future__ import annotations
 
@@ -91,3 +92,41 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     while x.dim() > 2:
         x = x.mean(-1)
     return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def valid_depth(truth: torch.Tensor) -> torch.Tensor:
+    """1.0 where a depth pixel holds a measurement, 0.0 where the sensor gave none (stored as 0:
+    dropout holes). Depth in [0, 1] of the far clip is 0 only there, so ``> 0`` is the test. Use it on
+    the *truth*: the encoders still see the zeros as input, the losses and metrics skip them."""
+    return (truth > 0).to(truth.dtype)
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    """sign(x) ln(1 + |x|) (DreamerV3): identity near 0, logarithmic for large magnitudes."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`symlog`: sign(x) (exp(|x|) - 1)."""
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+def unimix_probs(logits: torch.Tensor, unimix: float) -> torch.Tensor:
+    """softmax over the last dim mixed with ``unimix`` of the uniform (DreamerV3's 1%): every class keeps
+    probability >= unimix / classes, so the KL and its log-probabilities stay finite."""
+    probs = torch.softmax(logits, -1)
+    return (1.0 - unimix) * probs + unimix / logits.shape[-1] if unimix else probs
+
+
+def onehot_sample(probs: torch.Tensor) -> torch.Tensor:
+    """A one-hot draw from Categorical(probs) over the last dim, with straight-through gradients:
+    the value is the one-hot vector, the gradient that of ``probs`` (DreamerV3)."""
+    idx = torch.multinomial(probs.reshape(-1, probs.shape[-1]), 1).reshape(probs.shape[:-1])
+    onehot = F.one_hot(idx, probs.shape[-1]).to(probs.dtype)
+    return onehot + probs - probs.detach()
+
+
+def kl_categorical(probs_q: torch.Tensor, probs_p: torch.Tensor) -> torch.Tensor:
+    """KL(q || p) of independent categoricals (..., groups, classes), summed over groups and classes.
+    The probabilities must be positive (:func:`unimix_probs`)."""
+    return (probs_q * (probs_q.log() - probs_p.log())).sum((-2, -1))

@@ -31,6 +31,7 @@ from dwmp_models.checkpoint import FORMAT, LAST, CheckpointError, dataset_identi
 from dwmp_models.config import PretrainConfig, WorldModelConfig
 from dwmp_models.evaluate import EvalConfig, evaluate
 from dwmp_models.factory import build_world_model
+from dwmp_models.prop_baselines import fit_baselines
 
 #: Settings a resumed run may change; anything else must match the checkpoint.
 RESUMABLE = frozenset({"steps", "val_every", "ckpt_every", "log_every", "device"})
@@ -63,7 +64,7 @@ def _check_resume(ck: dict, model_cfg: WorldModelConfig, cfg: PretrainConfig, id
         diff = {k: (ck["model_config"].get(k), v) for k, v in model_cfg.to_dict().items() if ck["model_config"].get(k) != v}
         raise CheckpointError(f"--resume: model settings differ from {f} (checkpoint, now): {diff}")
     old = ck["train_config"]
-    diff = {k: (old.get(k), v) for k, v in asdict(cfg).items() if k not in RESUMABLE and old.get(k) != v}
+    diff = {k: (old.get(k), v) for k, v in _listify(cfg).items() if k not in RESUMABLE and old.get(k) != v}
     if diff:
         raise CheckpointError(f"--resume: training settings differ from {f} (checkpoint, now): {diff}")
     if ck["dataset"]["identity"] != identity:
@@ -154,6 +155,9 @@ def _pretrain(
             log(f"resuming {out} at step {start}")
     else:
         norm = Normalizer.fit(store, sampler.episodes)
+    # The proprioception baselines scored beside the model at every validation, fitted once on
+    # exactly this run's training episodes (with its families / splits filter).
+    baselines = fit_baselines(store, sampler.episodes, norm) if main else {}
     net = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
@@ -195,7 +199,7 @@ def _pretrain(
             )
 
     def validate(step: int) -> dict:
-        res = evaluate(model, store, norm, eval_cfg, device) if main else {}
+        res = evaluate(model, store, norm, eval_cfg, device, baselines=baselines) if main else {}
         if main:
             if not res:
                 log(f"step {step}: no held-out windows of {eval_cfg.seq_len} steps; validation skipped")
@@ -217,7 +221,7 @@ def _pretrain(
                 raise FloatingPointError(f"step {step}: loss is {float(loss)} ({ {k: float(v) for k, v in terms.items()} })")
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            grad_norms = model.clip_grad_norms(cfg.grad_clip)  # per module (WorldModel.clip_groups)
             opt.step()
             n_log += 1
             if step % cfg.log_every == 0 or step == cfg.steps:
@@ -226,6 +230,7 @@ def _pretrain(
                     "step": step,
                     "window_steps_per_s": n_log * window_steps / dt,
                     **{k: float(v.detach()) for k, v in terms.items()},
+                    **{f"grad_norm_{k}": v for k, v in grad_norms.items()},
                 }
                 t_log, n_log = time.perf_counter(), 0
                 if main:

@@ -81,7 +81,7 @@ class WorldModelFeatures(Representation):
         assert not drop_koopman or model.kind == "dwmp", "dwmp-nokoopman reads a dwmp world model"
         self.model = model
         self.drop_koopman = drop_koopman
-        self._d_k = model.cfg.latent_dim if drop_koopman else 0
+        self._d_k = model.koopman.latent_dim if drop_koopman else 0
 
     @property
     def world_model(self) -> WorldModel:

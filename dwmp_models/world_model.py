@@ -90,9 +90,29 @@ class WorldModel(nn.Module, abc.ABC):
         frozen = {id(p) for p in self.transition_parameters()}
         return [p for p in self.parameters() if id(p) not in frozen]
 
+    # ------------------------------------------------------------ optimisation
+    def clip_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Parameters whose gradient norms are clipped separately. A model of several modules with
+        separate losses names each: under one global norm the pixel-summed depth loss's spikes
+        would shrink every other module's steps too."""
+        return {"model": list(self.parameters())}
+
+    def clip_grad_norms(self, max_norm: float, only: list[nn.Parameter] | None = None) -> dict[str, float]:
+        """Clip each of :meth:`clip_groups` (restricted to ``only``) at ``max_norm``; the norms before clipping."""
+        keep = None if only is None else {id(p) for p in only}
+        out = {}
+        for name, params in self.clip_groups().items():
+            params = [p for p in params if p.grad is not None and (keep is None or id(p) in keep)]
+            if params:
+                out[name] = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+        return out
+
     # ------------------------------------------------------------ model-specific diagnostics
-    def prop_prediction_error(self, prop: torch.Tensor, mask: torch.Tensor, horizons: tuple[int, ...]) -> dict[int, float]:
-        """MSE of the model's own k-step proprioception predictor per horizon k ({} if it has none)."""
+    def prop_prediction_error(
+        self, prop: torch.Tensor, mask: torch.Tensor, horizons: tuple[int, ...], action: torch.Tensor | None = None
+    ) -> dict[int, float]:
+        """MSE of the model's own k-step proprioception predictor per horizon k ({} if it has none);
+        ``action`` (B, T, A) = the logged a_t, for predictors driven by actions."""
         return {}
 
     def spectrum(self) -> dict | None:

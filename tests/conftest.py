@@ -74,6 +74,17 @@ def collect_tiny(path, workers: int = 0, episodes: int = TINY["episodes"]):
     )
 
 
+@pytest.fixture
+def one_thread():
+    """A tiny model trains many times faster on one torch thread than on two when the CPUs are shared."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory, g1_assets):
     path = tmp_path_factory.mktemp("datasets") / "local" / "tiny"

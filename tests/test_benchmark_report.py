@@ -108,3 +108,192 @@ def test_results_without_a_region_or_renderer_are_errors(tmp_path):
 def test_unpaired_markers_are_refused(text):
     with pytest.raises(report.ReportError):
         report.check_markers(text)
+
+
+# ------------------------------------------------------------------ world models (issue 11)
+sys.path.insert(0, str(BENCH))  # world_model_compare imports _record as the scripts do
+compare = _load("world_model_compare")  # its statistics and figure: standard library + matplotlib only
+
+
+def test_welch_p_value_matches_the_t_tables():
+    # two-sided 5 % critical values of Student's t, and the Cauchy case df = 1 (p(|T| > 1) = 1/2)
+    for t, df in ((2.776445, 4), (4.302653, 2), (12.7062, 1), (2.042272, 30)):
+        assert compare.t_two_sided_p(t, df) == pytest.approx(0.05, abs=1e-5)
+    assert compare.t_two_sided_p(1.0, 1) == pytest.approx(0.5)
+    assert compare.t_two_sided_p(0.0, 3) == pytest.approx(1.0)
+    s = compare.summarize([1.0, 2.0, 3.0, float("nan"), None])
+    assert (s["mean"], s["std"], s["n"]) == (2.0, 1.0, 3)  # sample std (ddof = 1), non-finite values dropped
+    assert compare.summarize([1.0])["std"] is None
+    w = compare.welch(compare.summarize([1.0, 1.1, 0.9]), compare.summarize([1.5, 1.6, 1.4]))
+    assert w["df"] == pytest.approx(4.0) and w["t"] == pytest.approx(-6.1237, abs=1e-3) and w["distinct"]
+    assert compare.welch(compare.summarize([1.0]), compare.summarize([2.0]))["p"] is None  # one seed: no test
+
+
+def _metrics(depth: float, temporal: bool, koopman: bool) -> dict:
+    m = {"depth_mse": depth, "depth_mse_max": 1.5 * depth, "depth_mse_max_episode": 7, "windows": 8}
+    if temporal:
+        m |= {"openloop_mse@8": 2 * depth, "openloop_mse@16": 3 * depth, "copy_last_mse@8": 0.02, "copy_last_mse@16": 0.03}
+    if koopman:
+        m |= {"koopman_mse@1": 0.3, "koopman_mse@16": 0.5, "dmd_mse@1": 0.2, "dmd_mse@16": 0.9, "dmdc_mse@1": 0.19}
+        m |= {"copy_last_prop_mse@1": 0.1, "copy_last_prop_mse@16": 1.2}
+    return m
+
+
+def _compare_results() -> dict:
+    """A three-seed record built by the script's own aggregation: dwmp clearly best on unseen layouts,
+    dreamer and vae within each other's noise."""
+    base = {"dwmp": 0.0070, "dreamer": 0.0080, "vae": 0.0081}
+    jitter = {0: 0.0, 1: 0.0002, 2: -0.0002}
+    runs = {
+        m: {
+            seed: {
+                "run": f"runs/compare/{m}/seed{seed}",
+                "train_s": None if seed == 2 else 300.0,
+                "seen": _metrics(d + 0.001 + 3 * j, m != "vae", m == "dwmp"),  # noisier on seen layouts
+                "unseen": _metrics(d + j, m != "vae", m == "dwmp"),
+            }
+            for seed, j in jitter.items()
+        }
+        for m, d in base.items()
+    }
+    sweep = {
+        m: {latent: {0: runs[m][0] | {"unseen": _metrics(0.01 / latent + 0.006, True, m == "dwmp")}} for latent in (2, 8, 16)}
+        for m in ("dwmp", "dreamer")
+    }
+    settings = {"steps": 600, "batch": 16, "seq_len": 32, "latent_dim": 16, "windows": 128}
+    res = compare.assemble(settings, runs, sweep)
+    res["datasets"] = {
+        "seen": {"path": "datasets/local/wm_seen", "frames": 47833, "episodes": 100},
+        "unseen": {"path": "datasets/local/wm_unseen", "frames": 17409, "episodes": 30},
+    }
+    res["png"] = "benchmarks/fig5_depth_recon.png"
+    return res
+
+
+def _render_one(tmp_path: Path, stem: str, benchmark: str, results: dict, args: dict) -> str:
+    ns = argparse.Namespace(**args, results=tmp_path / "results" / f"{stem}.json")
+    record.write(ns.results, benchmark, ns, results, record.start())
+    md = tmp_path / "RESULTS.md"
+    md.write_text(PROSE_BEFORE + f"<!-- generated:{stem} -->\nPredates the JSON\n<!-- /generated -->\n" + PROSE_AFTER)
+    argv = ["--report", str(md), "--results-dir", str(ns.results.parent)]
+    assert report.main(argv) == 0
+    assert report.main([*argv, "--check"]) == 0
+    text = md.read_text()
+    assert "Predates the JSON" not in text and text.startswith(PROSE_BEFORE) and PROSE_AFTER in text
+    return text
+
+
+def test_world_model_compare_renders_seeds_tests_and_the_paper_order(tmp_path):
+    res = _compare_results()
+    d = res["models"]["dwmp"]["stats"]["unseen"]["depth_mse"]
+    assert d["n"] == 3 and d["mean"] == pytest.approx(0.0070) and d["std"] == pytest.approx(0.0002)
+    assert "depth_mse_max_episode" not in res["models"]["dwmp"]["stats"]["seen"]  # an episode id, not an error
+    compare.plot(res, tmp_path / "fig5.png")
+    assert (tmp_path / "fig5.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    text = _render_one(tmp_path, "world_model_compare", "world_model_compare", res, {"steps": 600})
+    assert "| dwmp | 3 | 300 (2 of 3 trained here) | 0.00800 ± 0.00060 | 0.00700 ± 0.00020 |" in text
+    assert "| copy last context frame | 0.02000 ± 0.00000 |" in text
+    # dwmp - dreamer on unseen layouts: beyond the noise (bold); dreamer - vae: within it
+    assert "| dwmp − dreamer | depth_mse | -0.00100 (-11.1 %), p = 0.111 | **-0.00100 (-12.5 %), p = 0.004** |" in text
+    row = next(ln for ln in text.splitlines() if ln.startswith("| dreamer − vae | depth_mse |"))
+    assert "**" not in row
+    assert (
+        "dwmp < dreamer < vae): **holds in the means, does not hold beyond the noise** (beyond the noise: every step at p < 0.05)"
+        in text
+    )
+    assert "| 16 | 0.500 ± 0.000 / 0.500 ± 0.000 | 0.900 ± 0.000 / 0.900 ± 0.000 | — | 1.200" in text  # dmdc@16 absent
+    assert "| dwmp | 2 | 1 | 0.00800 | 0.01100 |" in text  # latent sweep, one seed: no ± std
+    assert "![Fig. 5 with seeds](fig5_depth_recon.png)" in text
+    assert "sample standard deviation over seeds (ddof = 1)" in text
+
+
+def test_world_model_compare_keeps_rendering_one_seed_results(tmp_path):
+    one = {"seen": _metrics(0.0075, True, True), "unseen": _metrics(0.0066, True, True), "train_s": 455.0}
+    vae = {"seen": _metrics(0.0075, False, False), "unseen": _metrics(0.0067, False, False), "train_s": None}
+    res = {
+        "datasets": _compare_results()["datasets"],
+        "models": {"dwmp": one, "vae": vae},
+    }
+    args = {"steps": 1500, "batch": 16, "seq_len": 32, "latent_dim": 16, "windows": 128}
+    text = _render_one(tmp_path, "world_model_compare_1500", "world_model_compare", res, args)
+    assert "| dwmp | 455 | 0.00750 | 0.00660 | 0.01500 / 0.01320 | 0.02250 / 0.01980 |" in text
+    assert "| vae | — | 0.00750 | 0.00670 | — | — |" in text
+
+
+def _speed_results(new: bool) -> dict:
+    inference = {}
+    for latent, (d, r) in {2: (0.125, 0.132), 8: (0.110, 0.112), 16: (0.108, 0.109)}.items():
+        x = {"dwmp eager": 0.7, "dwmp onnx": d, "dreamer eager": 0.68, "dreamer onnx": r}
+        x["onnx_max_abs_diff"] = {"dwmp": 2e-7, "dreamer": 3e-7}
+        if new:
+            base = {2: 0.104, 8: 0.104, 16: 0.108}[latent]
+            x |= {"baseline_ms": base, "dwmp_onnx_vs_baseline": d / base, "regressed": d / base > 1.2}
+            x["dwmp_onnx_vs_baseline_per_dreamer"] = (d / base) / (r / {2: 0.103, 8: 0.103, 16: 0.109}[latent])
+        inference[latent] = x
+    res = {"paper_ms": {2: 1.25, 8: 8.67, 16: 22.12}, "inference": inference, "training": {"dwmp": 1700.0}}
+    res["training_threads"] = 2
+    if new:
+        res |= {"baseline_ms": {2: 0.104, 8: 0.104, 16: 0.108}, "baseline_source": "RESULTS.md 2026-12-13"}
+        res["max_regression"] = 1.2
+        summary = lambda v: compare.summarize([v])
+        res["trained"] = {
+            "source": "runs/compare/compare.json",
+            "mse_from": "read from the compare JSON",
+            "steps": 600,
+            "windows": 128,
+            "rows": [
+                {
+                    "kind": "dwmp",
+                    "latent": 2,
+                    "seed": 0,
+                    "seeds": 1,
+                    "run": "runs/compare/dwmp-l2/seed0",
+                    "step": 600,
+                    "onnx_max_abs_diff": 4e-7,
+                    "paper_name": "Dreamer-Koopman",
+                    "paper_ms": 1.25,
+                    "paper_max_mse": 0.023,
+                    "depth_mse_max_seen": summary(0.0151),
+                    "depth_mse_max_unseen": summary(0.0122),
+                    "depth_mse_seen": summary(0.0081),
+                    "depth_mse_unseen": None,
+                    "onnx_ms": 0.101,
+                    "eager_ms": 0.69,
+                }
+            ],
+        }
+    return res
+
+
+def test_world_model_speed_renders_the_baseline_and_table_iv(tmp_path):
+    args = {"calls": 2000, "batch": 16, "seq_len": 32, "dataset": "datasets/local/wm_seen", "train_steps": 10}
+    text = _render_one(tmp_path, "world_model_speed", "world_model_speed", _speed_results(new=True), args)
+    assert "| 2 | 1.25 ms | 0.125 ms | **0.125 ms** (met) | 0.132 ms | 0.95 | 1.20 (0.94) **regressed** | 0.700 ms |" in text
+    assert "| 16 | 22.12 ms | 2.212 ms | **0.108 ms** (met) | 0.109 ms | 0.99 | 1.00 (1.00) | " in text
+    assert "No regression beyond 1.2×: **not met** (worst 1.20×)" in text
+    assert "| Dreamer-Koopman (2) / dwmp | 1.25 ms | **0.101 ms** | 0.690 ms | 0.023 | **0.0122** | 0.0151 | — | 4e-07 |" in text
+    assert "| dwmp | 1,700 |" in text
+
+
+def test_world_model_speed_keeps_rendering_results_without_a_baseline(tmp_path):
+    args = {"calls": 2000, "batch": 16, "seq_len": 32, "dataset": "datasets/local/wm_seen", "train_steps": 10}
+    text = _render_one(tmp_path, "world_model_speed", "world_model_speed", _speed_results(new=False), args)
+    assert "| 8 | 8.67 ms | 0.867 ms | **0.110 ms** (met) | 0.112 ms | 0.98 | 0.700 ms | 0.680 ms | 3e-07 |" in text
+    assert "baseline" not in text.lower() and "Table IV: the checkpoints" not in text
+
+
+def test_koopman_compare_renders_mean_and_sample_std_per_split():
+    pred = {"1": 0.2, "16": 0.5}
+    runs = [
+        {"seed": s, "spectral_radius": 0.99 + 0.001 * s, "eval": {"seen": {"1": v, "16": 2 * v}}}
+        for s, v in enumerate((0.1, 0.2, 0.3))
+    ]
+    res = {
+        "baselines": {"seen": {"dmd": pred, "copy-last": {"1": 0.4, "16": 1.6}}},
+        "variants": {"default": {"config": {}, "runs": runs}},
+    }
+    lines = report.RENDERERS["koopman_compare"](res, {"steps": 2000, "windows": 256, "dataset": "d", "unseen": None})
+    text = "\n".join(lines)
+    assert "| dmd | — | — | 0.200 | 0.500 |" in text
+    assert "| Koopman default | 3 | 0.9920 | 0.200 ± 0.100 | 0.400 ± 0.200 |" in text  # sample std (ddof 1)

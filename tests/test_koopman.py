@@ -30,11 +30,19 @@ def trajectories(n: int, T: int, gen: torch.Generator) -> torch.Tensor:
     return torch.stack(out, 1)[..., :2].float()  # observe (x, y) only
 
 
-@pytest.fixture(scope="module")
-def trained():
+@pytest.fixture(scope="module", params=["paper", "stable"])
+def trained(request):
+    """The paper's plain loss, and K = S^-1 C S with ||C|| <= 1 (dwmp's default parametrisation).
+
+    Not here: the scale-invariant latent terms, which on this system learn the x^2 mode as a second
+    x mode (|eigenvalues| 0.902 / 0.990 / 0.991 against 0.905 / 0.980 / 0.990) while on the robot's
+    data they cost nothing measurable and stop the latent's collapse (benchmarks/RESULTS.md)."""
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
-    model = KoopmanModel(KoopmanConfig(input_dim=2, latent_dim=3, hidden=64, layers=2, pred_horizon=16, w_pred=1.0, exp_clip=4.0))
+    extra = {"stable": True} if request.param == "stable" else {}
+    model = KoopmanModel(
+        KoopmanConfig(input_dim=2, latent_dim=3, hidden=64, layers=2, pred_horizon=16, w_pred=1.0, exp_clip=4.0, **extra)
+    )
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, STEPS)
     for _ in range(STEPS):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -54,8 +55,9 @@ def test_encoder_and_transition_parameters_partition_the_model(kind):
     core = "visual.rssm" if kind == "dwmp" else "rssm"
     for part in ("inp", "gru", "prior_net"):
         assert any(n.startswith(f"{core}.{part}.") for n in names), part
-    assert all(n.startswith(f"{core}.") and ".post_net." not in n for n in names if n != "koopman.K")
-    assert ("koopman.K" in names) == (kind == "dwmp")
+    koopman = {"koopman.K", "koopman.S", "koopman.B"}  # K = S^-1 C(W) S, and B with control (the defaults)
+    assert all(n.startswith(f"{core}.") and ".post_net." not in n for n in names - koopman)
+    assert (names & koopman == koopman) == (kind == "dwmp")
 
 
 def test_freezing_the_transition_keeps_it_while_the_encoders_adapt():
@@ -70,7 +72,7 @@ def test_freezing_the_transition_keeps_it_while_the_encoders_adapt():
     x.square().mean().backward()
     opt.step()
     moved = {n for n, p in m.named_parameters() if not torch.equal(p, before[n])}
-    assert "koopman.K" not in moved and not any(".gru." in n or ".prior_net." in n for n in moved)
+    assert not moved & {"koopman.K", "koopman.S", "koopman.B"} and not any(".gru." in n or ".prior_net." in n for n in moved)
     assert any(n.startswith("koopman.phi") for n in moved) and any(n.startswith("visual.encoder") for n in moved)
 
 
@@ -96,3 +98,25 @@ def test_window_features_equal_streamed_encode_steps(kind, synthetic_batch):
             x, state = m.encode_step(state, b.prop[:, t], b.depth[:, t], prev)
             prev = b.action[:, t]
             torch.testing.assert_close(x, xs[:, t], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["dwmp", "dreamer"])
+def test_streaming_drift_compares_each_window_with_the_stream_at_the_same_steps(kind, normalizer):
+    """The window that starts at the episode's first step is the stream itself: zero drift at every
+    offset (an off-by-one between window and stream would show here); later windows start from the
+    zero state and differ, most at their first step."""
+    from factories import make_episode
+
+    from dwmp_models.evaluate import streaming_drift
+    from dwmp_models.imagination import episode_batch
+
+    torch.manual_seed(0)
+    ep = episode_batch(make_episode(30, seed=1), normalizer)
+    m = build_world_model(WorldModelConfig(kind=kind, **{**SMALL, "depth_shape": tuple(ep.depth.shape[-2:])}))
+    L = ep.shape[1]
+    drift = streaming_drift(m, ep, window=8, stride=4)
+    assert sorted(drift) == [0, 1, 2, 4]
+    n = len(range(0, L - 8 + 1, 4))
+    assert all(v.shape == (n,) and np.isfinite(v).all() for v in drift.values())
+    assert all(v[0] < 1e-5 for v in drift.values())  # the stream itself, up to float rounding
+    assert drift[0][1:].min() > 1e-3

@@ -101,15 +101,41 @@ def test_depth_dreamer_overfits_a_tiny_depth_dataset(windows):
     assert final < 0.15 * first, f"depth MSE {first:.4f} -> {final:.4f}"
 
 
+def test_dreamer_baseline_learns_real_windows(windows, one_thread):
+    """The DreamerV3-style baseline (categorical latents, symlog) trains on real windows: finite terms,
+    categorical latents, and its loss falls on a fixed batch within a few dozen steps (~390 -> ~90 here)."""
+    torch.manual_seed(0)
+    s, norm = windows
+    b = Batch.from_windows(s.windows(np.arange(0, len(s), len(s) // 4)[:4]), norm)
+    model = build_world_model(WorldModelConfig(kind="dreamer", **SMALL))
+    assert model.feature_dim == 4 * model.cfg.dreamer_classes + 32
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(50):
+        loss, terms = model(b)
+        assert all(torch.isfinite(v) for v in terms.values()), terms
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    first, last = np.mean(losses[:5]), np.mean(losses[-5:])
+    print(f"dreamer loss {first:.1f} -> {last:.1f}")
+    assert last < 0.4 * first, losses
+    probs = model.posterior(b)["s"].reshape(*b.shape, 4, -1)  # the posterior's probabilities, unimixed
+    torch.testing.assert_close(probs.sum(-1), torch.ones(b.shape + (4,)))
+    assert float(probs.min()) >= 0.01 / probs.shape[-1] * (1 - 1e-5) and float(probs.max()) > 0.5
+
+
 def _run(dataset, out, steps, resume=False, kind="dwmp", **over):
     cfg = PretrainConfig(steps=steps, **{**TRAIN, **over})
     return pretrain(dataset, out, WorldModelConfig(kind=kind, **SMALL), cfg, EVAL, resume=resume, log=lambda *_: None)
 
 
 def test_resume_reproduces_an_uninterrupted_run(tiny_dataset, tmp_path):
-    _run(tiny_dataset, tmp_path / "straight", 6)
-    _run(tiny_dataset, tmp_path / "split", 3)
-    summary = _run(tiny_dataset, tmp_path / "split", 6, resume=True)
+    seen = {"splits": ("seen",)}  # a tuple setting must compare equal to the list the checkpoint stores
+    _run(tiny_dataset, tmp_path / "straight", 6, **seen)
+    _run(tiny_dataset, tmp_path / "split", 3, **seen)
+    summary = _run(tiny_dataset, tmp_path / "split", 6, resume=True, **seen)
     assert summary["step"] == 6
     a, b = load_checkpoint(tmp_path / "straight"), load_checkpoint(tmp_path / "split")
     assert a["step"] == b["step"] == 6
@@ -140,6 +166,16 @@ def test_checkpoint_round_trip_and_refusals(tiny_dataset, tmp_path):
     save_checkpoint(tmp_path / "wire.pt", bad)
     with pytest.raises(CheckpointError, match="wire format"):
         load_world_model(tmp_path / "wire.pt")
+    # Checkpoints of before the categorical Dreamer lack ``dreamer_classes``: a dwmp one still loads, a
+    # dreamer one (Gaussian weights) is refused with a sentence, by eval-wm and by --resume alike.
+    before = {k: v for k, v in ck["model_config"].items() if k != "dreamer_classes"}
+    save_checkpoint(tmp_path / "old_dwmp.pt", dict(ck, model_config=before))
+    assert load_world_model(tmp_path / "old_dwmp.pt")[0].cfg.dreamer_classes == 16
+    save_checkpoint(tmp_path / "old_dreamer" / "last.pt", dict(ck, model_config={**before, "kind": "dreamer"}))
+    with pytest.raises(CheckpointError, match=r"older dwmp .* retrain it with `dwmp pretrain --model dreamer`"):
+        load_world_model(tmp_path / "old_dreamer")
+    with pytest.raises(CheckpointError, match=r"older dwmp"):
+        _run(tiny_dataset, tmp_path / "old_dreamer", 6, resume=True, kind="dreamer")
     data = (run / "last.pt").read_bytes()
     (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="damaged"):
