@@ -148,53 +148,263 @@ def _sampler_speed(r: dict, args: dict) -> list[str]:
 
 @renders("world_model_speed")
 def _world_model_speed(r: dict, args: dict) -> list[str]:
+    base = r.get("baseline_ms")  # absent in results written before issue 11
     rows = []
     for latent, x in r["inference"].items():
         paper = r["paper_ms"][latent]
         ratio = x["dwmp onnx"] / x["dreamer onnx"]
         diff = max(x["onnx_max_abs_diff"].values())
-        rows.append(
-            [
-                latent,
-                f"{paper:g} ms",
-                f"{paper / 10:.3f} ms",
-                f"**{x['dwmp onnx']:.3f} ms** ({verdict(x['dwmp onnx'], paper / 10, at_least=False)})",
-                f"{x['dreamer onnx']:.3f} ms",
-                f"{ratio:.2f}",
-                f"{x['dwmp eager']:.3f} ms",
-                f"{x['dreamer eager']:.3f} ms",
-                f"{diff:.0e}",
-            ]
-        )
-    out = table(
-        [
-            "latent",
-            "paper (Table IV)",
-            "target (≤ 1/10)",
-            "dwmp ONNX",
-            "Dreamer ONNX",
-            "dwmp / Dreamer ONNX",
-            "dwmp eager",
-            "Dreamer eager",
-            "ONNX vs torch max abs diff",
-        ],
-        rows,
-    )
+        row = [
+            latent,
+            f"{paper:g} ms",
+            f"{paper / 10:.3f} ms",
+            f"**{x['dwmp onnx']:.3f} ms** ({verdict(x['dwmp onnx'], paper / 10, at_least=False)})",
+            f"{x['dreamer onnx']:.3f} ms",
+            f"{ratio:.2f}",
+        ]
+        if base:
+            rel = x.get("dwmp_onnx_vs_baseline_per_dreamer")
+            row.append(
+                f"{x['dwmp_onnx_vs_baseline']:.2f}"
+                + ("" if rel is None else f" ({rel:.2f})")
+                + (" **regressed**" if x["regressed"] else "")
+            )
+        rows.append([*row, f"{x['dwmp eager']:.3f} ms", f"{x['dreamer eager']:.3f} ms", f"{diff:.0e}"])
+    header = ["latent", "paper (Table IV)", "target (≤ 1/10)", "dwmp ONNX", "Dreamer ONNX", "dwmp / Dreamer ONNX"]
+    if base:
+        header.append("dwmp ONNX / baseline (per Dreamer)")
+    out = table([*header, "dwmp eager", "Dreamer eager", "ONNX vs torch max abs diff"], rows)
     out += [
         "",
         f"Inference: batch 1, one thread, best of 10 interleaved blocks ({num(args['calls'])} calls per "
-        "candidate in all; the blocks of the four candidates alternate, so a noisy neighbour slows them alike).",
-        "",
-        *table(["model", "training window-steps/s"], [[k, num(v)] for k, v in r["training"].items()]),
-        "",
-        f"Training: batch {args['batch']} × seq {args['seq_len']} on windows of `{args['dataset']}`, "
-        f"{args['train_steps']} timed steps, {r['training_threads']} threads.",
+        "candidate in all; the blocks of the four candidates alternate, so a noisy neighbour slows them alike); "
+        "random weights, default sizes.",
     ]
+    if base:
+        worst = max(x["dwmp_onnx_vs_baseline"] for x in r["inference"].values())
+        limit = r["max_regression"]
+        then = " / ".join(f"{v:g}" for v in base.values())
+        out.append(
+            f"Baseline: dwmp ONNX {then} ms at latent {' / '.join(base)} ({r['baseline_source']}); in brackets the ratio "
+            "with each run's dwmp step in units of its own Dreamer step, which a loaded machine does not move. "
+            f"No regression beyond {limit:g}×: **{verdict(worst, limit, at_least=False)}** (worst {worst:.2f}×)."
+        )
+    if r.get("trained"):
+        out += ["", *_table_iv(r["trained"], args)]
+    if r["training"]:
+        out += [
+            "",
+            *table(["model", "training window-steps/s"], [[k, num(v)] for k, v in r["training"].items()]),
+            "",
+            f"Training: batch {args['batch']} × seq {args['seq_len']} on windows of `{args['dataset']}`, "
+            f"{args['train_steps']} timed steps, {r['training_threads']} threads.",
+        ]
     return out
+
+
+def _table_iv(t: dict, args: dict) -> list[str]:
+    """The paper's Table IV beside the trained checkpoints of a world_model_compare --latents sweep."""
+
+    def ms(v):
+        return "—" if v is None else f"{v:g} ms"
+
+    rows = [
+        [
+            f"{x['paper_name']} ({x['latent']}) / {x['kind']}",
+            ms(x["paper_ms"]),
+            f"**{x['onnx_ms']:.3f} ms**",
+            f"{x['eager_ms']:.3f} ms",
+            "—" if x["paper_max_mse"] is None else f"{x['paper_max_mse']:g}",
+            f"**{pm(x['depth_mse_max_unseen'], 4)}**",
+            pm(x["depth_mse_max_seen"], 4),
+            pm(x["depth_mse_unseen"], 4),
+            f"{x['onnx_max_abs_diff']:.0e}",
+        ]
+        for x in t["rows"]
+    ]
+    out = table(
+        [
+            "paper model (latent) / ours",
+            "paper: inf. time",
+            "ours: ONNX step",
+            "ours: eager step",
+            "paper: max recon. MSE",
+            "ours: worst-episode depth MSE unseen",
+            "… seen",
+            "ours: depth MSE unseen",
+            "ONNX vs torch",
+        ],
+        rows,
+    )
+    seeds = sorted({x["seeds"] for x in t["rows"]})
+    return out + [
+        "",
+        f"Table IV: the checkpoints of `{t['source']}` ({t['steps']} steps each, seed {t['rows'][0]['seed'] if t['rows'] else '—'}; "
+        f"MSEs over {', '.join(map(str, seeds))} seed(s), {t['windows']} windows per dataset), timed as above; "
+        f"MSEs {t['mse_from']}. Worst-episode = the largest per-episode mean depth MSE (valid pixels, far clip = 1); "
+        'the paper\'s dreamer row is its "DreamerV4", ours the DreamerV3-style baseline.',
+    ]
+
+
+def pm(s: dict | None, digits: int = 5) -> str:
+    """``mean ± std`` of a summary record (world_model_compare.summarize); the mean alone for one value."""
+    if not s or s.get("mean") is None:
+        return "—"
+    return f"{s['mean']:.{digits}f}" + ("" if s.get("std") is None else f" ± {s['std']:.{digits}f}")
 
 
 @renders("world_model_compare")
 def _world_model_compare(r: dict, args: dict) -> list[str]:
+    models = r["models"]
+    if models and "stats" not in next(iter(models.values())):
+        return _world_model_compare_one_seed(r, args)
+    st = {m: x["stats"] for m, x in models.items()}
+    seeds = ", ".join(map(str, r["seeds"]))
+
+    def train_s(x):
+        t = [v["train_s"] for v in x["runs"].values() if v.get("train_s") is not None]
+        if not t:
+            return "— (reused runs)"
+        return num(sum(t) / len(t)) + ("" if len(t) == len(x["runs"]) else f" ({len(t)} of {len(x['runs'])} trained here)")
+
+    rows = [
+        [
+            m,
+            str(len(x["runs"])),
+            train_s(x),
+            *(pm(st[m][split].get(key)) for key in ("depth_mse", "depth_mse_max") for split in ("seen", "unseen")),
+        ]
+        for m, x in models.items()
+    ]
+    out = table(
+        [
+            "model",
+            "seeds",
+            "training s (mean)",
+            "depth MSE seen",
+            "depth MSE unseen",
+            "worst-episode depth MSE seen",
+            "worst-episode depth MSE unseen",
+        ],
+        rows,
+    )
+    temporal = [m for m in st if "openloop_mse@8" in st[m]["seen"]]
+    ol = [[m, *(pm(st[m][split].get(f"openloop_mse@{k}")) for k in (8, 16) for split in ("seen", "unseen"))] for m in temporal]
+    if temporal:
+        ref = st[temporal[0]]
+        ol.append(
+            [
+                "copy last context frame",
+                *(pm(ref[split].get(f"copy_last_mse@{k}")) for k in (8, 16) for split in ("seen", "unseen")),
+            ]
+        )
+        out += ["", *table(["open-loop depth MSE", "@8 seen", "@8 unseen", "@16 seen", "@16 unseen"], ol)]
+    if r.get("pairs"):
+        cells: dict[tuple, dict] = {}
+        for p in r["pairs"]:
+            cells.setdefault((p["a"], p["b"], p["metric"]), {})[p["split"]] = p
+        prow = []
+        for (a, b, metric), by in cells.items():
+            prow.append([f"{a} − {b}", metric, *(_welch_cell(by.get(split)) for split in ("seen", "unseen"))])
+        out += ["", *table(["pair", "metric", "seen: Δ mean (rel.), Welch p", "unseen: Δ mean (rel.), Welch p"], prow)]
+    po = r.get("paper_order")
+    if po and po.get("steps"):
+        steps = "; ".join(
+            f"{s['better']} < {s['worse']}: {'yes' if s['holds'] else 'no'}" + ("" if s["p"] is None else f" (p = {s['p']:.3f})")
+            for s in po["steps"]
+        )
+        order = "; ".join(f"{split}: {' < '.join(ms)}" for split, ms in po["mean_order"].items())
+        out += [
+            "",
+            f"The paper's Fig. 5 ordering on {po['split']} layouts ({po['metric']}, {' < '.join(po['order'])}): "
+            f"**{_yes(po['holds_in_mean'])} in the means, "
+            + (
+                "not testable beyond the noise (one seed)"
+                if po["holds_beyond_noise"] is None
+                else f"{_yes(po['holds_beyond_noise'])} beyond the noise"
+            )
+            + f"** (beyond the noise: every step at p < 0.05). {steps}. Order of the means, {order}.",
+        ]
+    koop = _koopman_rows(st)
+    if koop:
+        out += ["", *table(["k", "Koopman (dwmp) seen / unseen", "DMD", "DMDc", "copy last state"], koop)]
+    if r.get("latents"):
+        lrow = []
+        for m, per in r["latents"].items():
+            for latent, x in per.items():
+                s = x["stats"]
+                lrow.append(
+                    [
+                        m,
+                        str(latent),
+                        str(len(x["runs"])),
+                        *(pm(s[split].get(key)) for key in ("depth_mse", "depth_mse_max") for split in ("seen", "unseen")),
+                    ]
+                )
+        out += [
+            "",
+            *table(
+                [
+                    "latent sweep (Table IV)",
+                    "latent",
+                    "seeds",
+                    "depth MSE seen",
+                    "depth MSE unseen",
+                    "worst-episode seen",
+                    "worst-episode unseen",
+                ],
+                lrow,
+            ),
+        ]
+    a, ds = r["settings"], r["datasets"]
+    out += [
+        "",
+        f"{a['steps']} Adam steps, batch {a['batch']} × {a['seq_len']}, latent {a['latent_dim']}, trained on seen layouts only; "
+        f"seeds {seeds} per model; cells are the mean ± {r['std']}; pairs by {r['test']} "
+        "(**bold**: beyond the noise). Metrics on "
+        f"{a['windows']} windows per dataset. Seen: `{ds['seen']['path']}` ({num(ds['seen']['frames'])} frames, held-out "
+        f"episodes); unseen: `{ds['unseen']['path']}` ({num(ds['unseen']['frames'])} frames, every episode). Depth in units "
+        "of the far clip; worst-episode = the largest per-episode mean depth MSE; Koopman and baseline errors in "
+        "normalised proprioception units.",
+    ]
+    if r.get("png"):
+        png = r["png"]
+        shown = png.removeprefix("benchmarks/")
+        out += ["", f"![Fig. 5 with seeds]({shown})" if shown != png else f"Figure: `{png}`."]
+    return out
+
+
+def _yes(x) -> str:
+    return "—" if x is None else ("holds" if x else "does not hold")
+
+
+def _welch_cell(p: dict | None) -> str:
+    if p is None:
+        return "—"
+    rel = "" if p.get("rel") is None else f" ({p['rel'] * 100:+.1f} %)"
+    txt = f"{p['diff']:+.5f}{rel}"
+    if p["p"] is None:
+        return txt + ", one seed: no test"
+    txt += f", p = {p['p']:.3f}"
+    return f"**{txt}**" if p["distinct"] else txt
+
+
+def _koopman_rows(st: dict) -> list[list[str]]:
+    """k-step proprioception errors: the Koopman model against the linear and copy-last baselines (seen / unseen)."""
+    src = next((x for x in st.values() if any(k.startswith("koopman_mse@") for k in x["seen"])), None)
+    if src is None:
+        return []
+    ks = sorted(int(k.split("@")[1]) for k in src["seen"] if k.startswith("koopman_mse@"))
+
+    def both(key, digits=3):
+        s, u = src["seen"].get(key), src["unseen"].get(key)
+        return "—" if s is None else f"{pm(s, digits)} / {pm(u, digits)}"
+
+    return [[str(k), *(both(f"{name}_mse@{k}") for name in ("koopman", "dmd", "dmdc", "copy_last_prop"))] for k in ks]
+
+
+def _world_model_compare_one_seed(r: dict, args: dict) -> list[str]:
+    """Results written before issue 11: one seed, the metrics directly under each model."""
     models = r["models"]
 
     def pair(m, key):
@@ -243,6 +453,33 @@ def _world_model_compare(r: dict, args: dict) -> list[str]:
                 + ", ".join(f"{v:.2f} at k = {k.split('@')[1]}" for k, v in ks.items())
                 + "."
             )
+    return out
+
+
+@renders("koopman_compare")
+def _koopman_compare(r: dict, args: dict) -> list[str]:
+    """Koopman k-step MSE per variant (mean ± sample std over seeds) beside copy-last / DMD / DMDc, one table per split."""
+    base, variants = r["baselines"], r["variants"]
+    out: list[str] = []
+    for split, preds in base.items():
+        ks = sorted(int(k) for k in next(iter(preds.values())))
+        rows = [[name, "—", "—"] + [f"{d[str(k)]:.3f}" for k in ks] for name, d in preds.items()]
+        for name, v in variants.items():
+            runs = v["runs"]
+            cells = []
+            for k in ks:
+                xs = [run["eval"][split][str(k)] for run in runs]
+                mean = sum(xs) / len(xs)
+                sd = (sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5 if len(xs) > 1 else None
+                cells.append(f"{mean:.3f}" + (f" ± {sd:.3f}" if sd is not None else ""))
+            rho = max(run["spectral_radius"] for run in runs)
+            rows.append([f"Koopman {name}", str(len(runs)), f"{rho:.4f}"] + cells)
+        out += [f"**{split}**", "", *table(["predictor", "seeds", "max ρ(K)"] + [f"k={k}" for k in ks], rows), ""]
+    out.append(
+        f"{args['steps']} Adam steps per run, batch 32 × 32; MSE of the k-step prediction in normalised units over "
+        f"{args['windows']} evenly spaced windows per split (seen: held-out episodes of `{args['dataset']}`; unseen: "
+        f"`{args.get('unseen')}`, every episode); ± is the sample std over seeds."
+    )
     return out
 
 
@@ -331,6 +568,7 @@ LIBS = {
     "sampler_speed": ("lerobot", "datasets", "numpy"),
     "world_model_speed": ("torch", "onnxruntime"),
     "world_model_compare": ("torch",),
+    "koopman_compare": ("torch",),
     "inspect_speed": ("torch", "rerun-sdk", "lerobot"),
     "mcap_import_speed": ("mcap", "mcap-ros2-support", "lerobot"),
     "student_rollout_speed": ("mujoco", "torch", "onnxruntime"),
