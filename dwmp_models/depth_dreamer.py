@@ -42,6 +42,7 @@ from dwmp_data.spec import DEPTH_SHAPE
 from dwmp_models.layers import (
     ConvDecoder,
     ConvEncoder,
+    depth_error_sums,
     gaussian_params,
     kl_categorical,
     kl_diag,
@@ -49,7 +50,6 @@ from dwmp_models.layers import (
     mlp,
     onehot_sample,
     unimix_probs,
-    valid_depth,
 )
 
 
@@ -193,15 +193,13 @@ class RSSM(nn.Module):
 def pixel_sq_error(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     """Squared depth error summed over the valid pixels of ``truth`` (:func:`valid_depth`): (B, T, H, W) -> (B, T).
     Pixels the sensor left at 0 are no target, whatever the prediction there."""
-    assert pred.shape == truth.shape, f"{tuple(pred.shape)} vs {tuple(truth.shape)}"
-    return ((pred - truth).square() * valid_depth(truth)).sum((-2, -1))
+    return depth_error_sums(pred, truth, (-2, -1))[0]
 
 
 def depth_reconstruction(pred: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(the loss: :func:`pixel_sq_error` averaged over valid steps, ``depth_mse``: the same squared errors
     per valid pixel of the valid steps). On frames with every pixel valid, mse = loss / (H W)."""
-    sq = pixel_sq_error(pred, truth)
-    n_valid = valid_depth(truth).sum((-2, -1))
+    sq, n_valid = depth_error_sums(pred, truth, (-2, -1))
     mse = (sq * mask).sum() / (n_valid * mask).sum().clamp_min(1.0)
     return masked_mean(sq, mask), mse
 

@@ -28,7 +28,7 @@ from dwmp_data.errors import DatasetError
 from dwmp_data.sampler import FrameStore, WindowFilter, WindowSampler
 from dwmp_models.batch import WINDOW_KEYS, Batch, Normalizer
 from dwmp_models.config import EvalConfig
-from dwmp_models.layers import valid_depth
+from dwmp_models.layers import depth_error_sums
 from dwmp_models.prop_baselines import LinearDynamics, copy_last_error, fit_baselines, training_episodes
 
 HORIZONS = (1, 2, 4, 8, 16)
@@ -55,20 +55,11 @@ def groups(store: FrameStore, cfg: EvalConfig) -> dict[str, WindowFilter]:
     return out
 
 
-def _depth_sums(pred: torch.Tensor, truth: torch.Tensor, dim, weight: torch.Tensor | None = None):
-    """Squared error summed over the valid truth pixels, and their number, over ``dim``.
-    ``weight`` (broadcastable to ``truth``, e.g. the step mask) further restricts them."""
-    valid = valid_depth(truth)
-    if weight is not None:
-        valid = valid * weight
-    return ((pred - truth).square() * valid).sum(dim), valid.sum(dim)
-
-
 def masked_depth_mse(pred: torch.Tensor, truth: torch.Tensor, dim=None) -> torch.Tensor:
     """Per-pixel MSE over the valid pixels of ``truth`` only (over ``dim``, every dim if None);
     0 where there is no valid pixel."""
     dim = tuple(range(truth.dim())) if dim is None else dim
-    sse, n = _depth_sums(pred, truth, dim)
+    sse, n = depth_error_sums(pred, truth, dim)
     return sse / n.clamp_min(1.0)
 
 
@@ -122,7 +113,7 @@ def evaluate_sampler(
         B = b.shape[0]
         step = b.mask[:, :, None, None]
         rec = model.reconstruct(b)
-        sse, npx = _depth_sums(rec["depth"], b.depth, (1, 2, 3), step)
+        sse, npx = depth_error_sums(rec["depth"], b.depth, (1, 2, 3), step)
         depth.add("depth_mse", sse.sum(), npx.sum())
         for ep, e_sse, e_n in zip(episode_of(w["index"][:, 0]), sse.tolist(), npx.tolist()):
             per_episode.add(str(int(ep)), e_sse, e_n)
@@ -130,9 +121,9 @@ def evaluate_sampler(
         if rec.get("prop") is not None:
             acc["prop_rec_mse"] = float((rec["prop"] - b.prop).square().mean())
         truth, tstep = b.depth[:, c : c + K], step[:, c : c + K]
-        copy = _depth_sums(b.depth[:, c - 1 : c].expand_as(truth), truth, (0, 2, 3), tstep)
+        copy = depth_error_sums(b.depth[:, c - 1 : c].expand_as(truth), truth, (0, 2, 3), tstep)
         im = model.imagine(b, c, K) if model.can_imagine else None
-        ol = _depth_sums(im["depth"], truth, (0, 2, 3), tstep) if im is not None else None
+        ol = depth_error_sums(im["depth"], truth, (0, 2, 3), tstep) if im is not None else None
         for k in hs:
             depth.add(f"copy_last_mse@{k}", copy[0][k - 1], copy[1][k - 1])
             if ol is not None:

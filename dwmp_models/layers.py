@@ -101,6 +101,17 @@ def valid_depth(truth: torch.Tensor) -> torch.Tensor:
     return (truth > 0).to(truth.dtype)
 
 
+def depth_error_sums(pred: torch.Tensor, truth: torch.Tensor, dim, weight: torch.Tensor | None = None):
+    """(squared error summed over the valid pixels of ``truth``, their number), both summed over
+    ``dim``: the one depth error that training losses and metrics share. ``weight`` (broadcastable
+    to ``truth``, e.g. the step mask) further restricts the pixels."""
+    assert pred.shape == truth.shape, f"{tuple(pred.shape)} vs {tuple(truth.shape)}"
+    valid = valid_depth(truth)
+    if weight is not None:
+        valid = valid * weight
+    return ((pred - truth).square() * valid).sum(dim), valid.sum(dim)
+
+
 def symlog(x: torch.Tensor) -> torch.Tensor:
     """sign(x) ln(1 + |x|) (DreamerV3): identity near 0, logarithmic for large magnitudes."""
     return torch.sign(x) * torch.log1p(x.abs())
