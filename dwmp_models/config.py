@@ -58,16 +58,17 @@ class WorldModelConfig:
         64, "Koopman latent d_k: phi lifts the 103-d proprioception into it (default chosen by measurement, RESULTS.md).", min=1
     )
     koopman_stable: bool = setting(
-        True, "K = W / max(1, ||W||_2): rho(K) <= 1 by construction (--no-koopman-stable: the paper's free K)."
+        True, "K = S^-1 C S with ||C||_2 <= 1: rho(K) <= 1 by construction (--no-koopman-stable: the paper's free K)."
     )
     koopman_control: bool = setting(
         True, "Koopman with control, z_{t+1} = K z_t + B a_t (--no-koopman-control: the paper's autonomous z_{t+1} = K z_t)."
     )
     koopman_state_inclusive: bool = setting(
-        True, "Lift to [o, phi(o)] with psi the projection onto o (EDMD's dictionary holds the state); off: phi compresses o."
+        True,
+        "Lift to the concatenation (o, phi(o)) with psi the projection onto o (EDMD's dictionary holds the state); off: phi compresses o.",
     )
     koopman_scale_invariant: bool = setting(
-        True, "Divide the latent-linearity terms by the latent's mean square, so z cannot lower them by shrinking."
+        True, "Latent-linearity errors in units of each learned coordinate's variance, so z cannot lower them by shrinking."
     )
     deter_dim: int = setting(128, "GRU recurrent state size.", min=1)
     hidden: int = setting(128, "Width of every MLP.", min=8)
