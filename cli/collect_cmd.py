@@ -12,6 +12,7 @@ from cli.common import console, friendly
 from cli.options import COLLECT_ROLLOUT, RolloutOptions, with_configs
 from dwmp_data.collect import CollectPlan, collect_to_dataset
 from dwmp_data.lerobot_io import dataset_dir
+from dwmp_data.rollout import is_clean_success
 
 
 @friendly
@@ -27,6 +28,9 @@ def collect_command(
 ) -> None:
     """Collect episodes in simulation and write them as a LeRobot v3 dataset.
 
+    An episode ends at the first obstacle contact, as in the paper's Phase 1, unless
+    --no-contact-terminates; every episode records which robot body touched which obstacle, when.
+
     Interrupt with Ctrl-C at any time: the episode in progress is finished and kept, then the
     dataset is finalized and --resume continues. A run killed outright rolls back to its last
     checkpoint (at most --checkpoint-s of work is lost).
@@ -39,21 +43,23 @@ def collect_command(
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("{task.fields[fps]} frames/s"),
-        TextColumn("success {task.fields[sr]}"),
+        TextColumn("clean success {task.fields[clean]} (contacts allowed {task.fields[sr]})"),
         TimeElapsedColumn(),
         TextColumn("ETA"),
         TimeRemainingColumn(),
     )
-    stats = {"n": 0, "ok": 0, "frames": 0, "t0": time.perf_counter()}
+    stats = {"n": 0, "ok": 0, "clean": 0, "frames": 0, "t0": time.perf_counter()}
     with Progress(*columns, console=console) as bar:
-        task = bar.add_task(f"collect {repo_id}", total=episodes, fps="-", sr="-")
+        task = bar.add_task(f"collect {repo_id}", total=episodes, fps="-", sr="-", clean="-")
 
         def tick(ep):
             stats["n"] += 1
             stats["ok"] += ep.meta.outcome == "success"
+            stats["clean"] += is_clean_success(ep.meta.outcome, ep.meta.contact_steps)
             stats["frames"] += len(ep)
             rate = stats["frames"] / (time.perf_counter() - stats["t0"])
-            bar.update(task, advance=1, fps=f"{rate:,.0f}", sr=f"{stats['ok'] / stats['n']:.2f}")
+            n = stats["n"]
+            bar.update(task, advance=1, fps=f"{rate:,.0f}", sr=f"{stats['ok'] / n:.2f}", clean=f"{stats['clean'] / n:.2f}")
 
         def started(already):
             bar.update(task, completed=already)
@@ -76,4 +82,12 @@ def collect_command(
     if res.interrupted:
         console.print(f"[yellow]interrupted[/]: {held} episodes are in {path}; continue with the same command plus --resume")
         raise typer.Exit(130)
-    console.print(f"{path}: {held} episodes ({res.written} new, {res.frames} frames)")
+    msg = f"{path}: {held} episodes ({res.written} new, {res.frames} frames)"
+    if stats["n"]:
+        n = stats["n"]
+        ends = "episodes end at the first obstacle contact" if env_cfg.contact_terminates else "contact does not end an episode"
+        msg += (
+            f"; new episodes: clean success {stats['clean'] / n:.2f}, success with contacts allowed {stats['ok'] / n:.2f} "
+            f"({ends})"
+        )
+    console.print(msg)

@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from cli.common import console, friendly, out
-from dwmp_data.dataset_check import content_hash, dataset_info, validate
+from dwmp_data.dataset_check import content_hash, dataset_info, episode_info, validate
 
 app = typer.Typer(help="Inspect and check LeRobot datasets written by dwmp.", no_args_is_help=True)
 
@@ -28,8 +28,17 @@ def info_command(
     path: Path = typer.Argument(..., help="Dataset directory (ROOT/REPO_ID)."),
     hash_: bool = typer.Option(False, "--hash", help="Also compute the content hash (reads every frame)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
+    episode: int = typer.Option(
+        None,
+        "--episode",
+        min=0,
+        help="Show this episode instead: its metadata and which robot body touched which obstacle, when.",
+    ),
 ) -> None:
-    """Episodes, frames, per-family counts and success rates, features and size on disk."""
+    """Episodes, frames, per-family counts, success rates and obstacle contacts, features and size on disk."""
+    if episode is not None:
+        _episode(path, episode, as_json)
+        return
     info = dataset_info(path)
     if hash_:
         info["content_hash"] = content_hash(path)
@@ -41,12 +50,27 @@ def info_command(
         f"({info['frames'] / info['fps']:.0f} s), {_size(info['size_bytes'])} on disk, robot {info['robot_type']}"
     )
     out.print(f"phases {info['phases']}  splits {info['splits']}")
-    fam = Table(title="episodes per family")
-    for c in ("family", "episodes", "frames", "success", "contact"):
+    fam = Table(
+        title="episodes per family",
+        caption="clean success: reached the target without obstacle contact; success: contacts allowed",
+    )
+    for c in ("family", "episodes", "frames", "clean success", "success (contacts allowed)", "contact"):
         fam.add_column(c, justify="left" if c == "family" else "right")
     for k, v in sorted(info["families"].items()):
-        fam.add_row(k, str(v["episodes"]), str(v["frames"]), f"{v['success_rate']:.2f}", f"{v['contact_rate']:.2f}")
+        rates = (f"{v[r]:.2f}" for r in ("clean_success_rate", "success_rate", "contact_rate"))
+        fam.add_row(k, str(v["episodes"]), str(v["frames"]), *rates)
     out.print(fam)
+    if any(info["contacts"].values()):
+        ct = Table(
+            title="obstacle contacts",
+            caption="episodes: how many touched it; steps: in contact, summed; --episode N lists one episode's",
+        )
+        for c in ("family", "obstacle", "robot body", "episodes", "steps"):
+            ct.add_column(c, justify="right" if c in ("episodes", "steps") else "left")
+        for k, rows in sorted(info["contacts"].items()):
+            for r in rows:
+                ct.add_row(k, r["obstacle"], r["body"], f"{r['episodes']}/{info['families'][k]['episodes']}", str(r["steps"]))
+        out.print(ct)
     ft = Table(title="features")
     for c in ("feature", "dtype", "shape"):
         ft.add_column(c)
@@ -55,6 +79,33 @@ def info_command(
     out.print(ft)
     if hash_:
         out.print(f"content hash {info['content_hash']}")
+
+
+def _episode(path: Path, episode: int, as_json: bool) -> None:
+    row = episode_info(path, episode)
+    if as_json:
+        out.print_json(json.dumps(row))
+        return
+    out.print(
+        f"[bold]{path}[/] episode {episode}: {row.get('family')} / {row.get('split')} seed {row.get('seed')}, "
+        f"{row['length']} frames, outcome {row.get('outcome')}, {row.get('contact_steps')} contact step(s), "
+        f"policy {row.get('policy_id')} ({row.get('phase')}), exploration {row.get('exploration')}",
+        highlight=False,
+    )
+    if row["contacts"] is None:
+        out.print("contacts: not recorded (dataset written before dwmp recorded them)")
+        return
+    if row.get("contact_terminates") is not None:
+        out.print(f"collected with --{'' if row['contact_terminates'] else 'no-'}contact-terminates")
+    if not row["contacts"]:
+        out.print("no obstacle contact")
+        return
+    t = Table(title="obstacle contacts", caption="steps are frame indices (50 Hz)")
+    for c in ("robot body", "obstacle", "first step", "last step", "steps in contact"):
+        t.add_column(c, justify="left" if c in ("robot body", "obstacle") else "right")
+    for e in row["contacts"]:
+        t.add_row(e["body"], e["obstacle"], str(e["first_step"]), str(e["last_step"]), str(e["steps"]))
+    out.print(t)
 
 
 @app.command("validate")

@@ -1,4 +1,4 @@
-"""``dwmp eval``: success / contact / fall / timeout rates per obstacle family."""
+"""``dwmp eval``: clean success, success with contacts allowed, contact / fall / timeout rates per obstacle family."""
 
 from __future__ import annotations
 
@@ -11,20 +11,42 @@ from rich.table import Table
 
 from cli.common import console, friendly, out, write_json_atomic
 from cli.options import EVAL_ROLLOUT, RolloutOptions, with_configs
-from dwmp_data.rollout import evaluate, summarise
+from dwmp_data.rollout import contact_summary, evaluate, summarise
+
+#: Contact rows shown per family (the rest are in --json).
+CONTACT_ROWS = 5
 
 
 def results_table(summary: dict, title: str) -> Table:
-    t = Table(title=title, caption="contact: any obstacle touch; clean: success without contact; steps: mean length")
-    for col in ("family", "n", "success", "contact", "fall", "timeout", "clean", "steps"):
+    t = Table(
+        title=title,
+        caption="clean success: reached the target without touching an obstacle (as the paper counts success); "
+        "success: reached it, contacts allowed; contact: any obstacle touch; steps: mean length",
+    )
+    for col in ("family", "n", "clean success", "success (contacts allowed)", "contact", "fall", "timeout", "steps"):
         t.add_column(col, justify="right" if col != "family" else "left")
     for fam, s in summary.items():
         t.add_row(
             fam,
             str(s["episodes"]),
-            *(f"{s[k]:.2f}" for k in ("success", "contact", "fall", "timeout", "clean_success")),
+            *(f"{s[k]:.2f}" for k in ("clean_success", "success", "contact", "fall", "timeout")),
             f"{s['mean_steps']:.0f}",
         )
+    return t
+
+
+def contacts_table(contacts: dict[str, list[dict]], summary: dict) -> Table | None:
+    """Which robot bodies touched which obstacles, per family; None when nothing was touched."""
+    if not any(contacts.values()):
+        return None
+    t = Table(title="obstacle contacts", caption="episodes: how many touched it; steps: control steps in contact, summed")
+    for col in ("family", "obstacle", "robot body", "episodes", "steps"):
+        t.add_column(col, justify="right" if col in ("episodes", "steps") else "left")
+    for fam, rows in contacts.items():
+        for r in rows[:CONTACT_ROWS]:
+            t.add_row(fam, r["obstacle"], r["body"], f"{r['episodes']}/{summary[fam]['episodes']}", str(r["steps"]))
+        if len(rows) > CONTACT_ROWS:
+            t.add_row(fam, f"... {len(rows) - CONTACT_ROWS} more (--json)", "", "", "")
     return t
 
 
@@ -33,9 +55,13 @@ def results_table(summary: dict, title: str) -> Table:
 def eval_command(
     rollout: RolloutOptions,
     episodes: int = typer.Option(20, min=1, help="Episodes per family."),
-    json_out: Path = typer.Option(None, "--json", help="Also write the rates (and every episode) as JSON here."),
+    json_out: Path = typer.Option(
+        None,
+        "--json",
+        help="Also write the rates, the contact breakdown and every episode (with its contact events) as JSON here.",
+    ),
 ) -> None:
-    """Run a policy across obstacle families and print its outcome rates."""
+    """Run a policy across obstacle families and print its outcome rates, clean success first."""
     r = rollout
     pol, env_cfg = r.policy_factory()(), r.env_config()
     total = len(r.families) * episodes
@@ -43,25 +69,36 @@ def eval_command(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("success {task.fields[sr]}"),
+        TextColumn("clean success {task.fields[clean]} (contacts allowed {task.fields[sr]})"),
         TimeElapsedColumn(),
         TextColumn("ETA"),
         TimeRemainingColumn(),
     )
-    done = {"n": 0, "ok": 0}
+    done = {"n": 0, "ok": 0, "clean": 0}
     with Progress(*columns, console=console, transient=False) as bar:
-        task = bar.add_task(f"eval {r.policy} {r.split}", total=total, sr="-")
+        task = bar.add_task(f"eval {r.policy} {r.split}", total=total, sr="-", clean="-")
 
         def tick(res):
             done["n"] += 1
             done["ok"] += res.outcome == "success"
-            bar.update(task, advance=1, sr=f"{done['ok'] / done['n']:.2f}")
+            done["clean"] += res.clean_success
+            bar.update(task, advance=1, sr=f"{done['ok'] / done['n']:.2f}", clean=f"{done['clean'] / done['n']:.2f}")
 
         results = evaluate(pol, list(r.families), r.split, episodes, r.seed, r.difficulty, env_cfg, progress=tick)
-    summary = summarise(results)
+    summary, contacts = summarise(results), contact_summary(results)
     out.print(results_table(summary, f"{r.policy} on {r.split} scenes (difficulty {r.difficulty}, seed {r.seed})"))
+    table = contacts_table(contacts, summary)
+    if table is not None:
+        out.print(table)
     if json_out:
         write_json_atomic(
-            json_out, {**asdict(rollout), "episodes": episodes, "summary": summary, "results": [r.__dict__ for r in results]}
+            json_out,
+            {
+                **asdict(rollout),
+                "episodes": episodes,
+                "summary": summary,
+                "contacts": contacts,
+                "results": [asdict(x) for x in results],
+            },
         )
         console.print(f"wrote {json_out}")

@@ -4,8 +4,9 @@ A config field made with :func:`dwmp_models.config.setting` carries its help tex
 metadata. :func:`with_configs` gives a command one option per field of each :class:`Group` and calls
 it with the built configs instead. Tuples are comma lists on the command line ("8,16,32,64"),
 ``tuple | None`` an optional comma list, bools ``--x/--no-x`` flags. A group names the fields a
-command sets itself (``omit``, with the reason) and its deliberate departures from the dataclass
-defaults (``defaults``), so both are visible in one place and checked by tests/test_cli_options.py.
+command sets itself (``omit``, with the reason), its deliberate departures from the dataclass
+defaults (``defaults``) and the help texts that say why such a default is what it is (``helps``),
+so all are visible in one place and checked by tests/test_cli_options.py.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import typer
 
 from cli.policies import policy_factory
 from dwmp_data.assets import POLICIES
+from dwmp_data.collect import CONTACT_TERMINATES
 from dwmp_data.errors import UsageError
 from dwmp_data.policy import Policy
 from dwmp_data.sim.depth import DepthConfig, DepthNoise
@@ -72,7 +74,8 @@ class Group:
 
     ``prefix`` goes before every option name ("val_" -> --val-context); ``rename`` maps a field to
     its option name (kind -> model); ``omit`` maps a field the command sets itself to the reason;
-    ``defaults`` holds this command's own default where it differs from the dataclass on purpose.
+    ``defaults`` holds this command's own default where it differs from the dataclass on purpose;
+    ``helps`` this command's own help text for a field, where its default needs its reason said.
     """
 
     cls: type
@@ -81,10 +84,11 @@ class Group:
     rename: Mapping[str, str] = field(default_factory=dict)
     omit: Mapping[str, str] = field(default_factory=dict)
     defaults: Mapping[str, Any] = field(default_factory=dict)
+    helps: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
         names = {f.name for f in fields(self.cls)}
-        for what, keys in (("rename", self.rename), ("omit", self.omit), ("defaults", self.defaults)):
+        for what, keys in (("rename", self.rename), ("omit", self.omit), ("defaults", self.defaults), ("helps", self.helps)):
             assert set(keys) <= names, f"{self.cls.__name__} has no field(s) {sorted(set(keys) - names)} ({what})"
         assert all(self.omit.values()), "say why a field is no option"
 
@@ -102,11 +106,14 @@ class Group:
         assert f.default is not MISSING, f"{self.cls.__name__}.{f.name} needs a default to be an option"
         return self.defaults.get(f.name, f.default)
 
+    def help(self, f: Field) -> str:
+        return self.helps.get(f.name, f.metadata.get("help"))
+
     def parameter(self, f: Field) -> inspect.Parameter:
         tp = typing.get_type_hints(self.cls)[f.name]
         meta, name = f.metadata, self.option(f)
         assert meta.get("help"), f"{self.cls.__name__}.{f.name} has no help text (use dwmp_models.config.setting)"
-        kw: dict[str, Any] = {"help": meta["help"], "rich_help_panel": self.panel}
+        kw: dict[str, Any] = {"help": self.help(f), "rich_help_panel": self.panel}
         if tp is bool:
             decls, annotation = (f"{name}/--no-{name[2:]}",), bool
         elif _tuple_args(tp) is not None:
@@ -170,7 +177,7 @@ class RolloutOptions:
     depth: bool = setting(True, "Render the depth camera (off: physics and policy only).")
     depth_noise: bool = setting(True, "Apply the depth noise model (Gaussian, holes).")
     depth_latency: bool = setting(False, "Show the policy the previous depth frame (one-frame latency).")
-    contact_terminates: bool = setting(False, "End an episode at the first obstacle contact.")
+    contact_terminates: bool = setting(False, "End an episode at the first obstacle contact, as the paper's Phase 1 does.")
 
     def __post_init__(self):
         check_settings(self)
@@ -190,12 +197,26 @@ class RolloutOptions:
         return policy_factory(self.policy, self.exploration)
 
 
-#: ``dwmp eval`` scores the expert by default.
-EVAL_ROLLOUT = Group(RolloutOptions, "Rollout")
-#: ``dwmp collect`` explores by default (the world model must see off-expert states) and always renders depth.
+#: ``dwmp eval`` scores the expert by default, and lets contacts go on: one run gives both success rates.
+EVAL_ROLLOUT = Group(
+    RolloutOptions,
+    "Rollout",
+    helps={
+        "contact_terminates": "End an episode at the first obstacle contact. Off by default here: contacts are "
+        "counted either way, so one run reports both clean success (no contact, as the paper counts it) and "
+        "success with contacts allowed."
+    },
+)
+#: ``dwmp collect`` explores by default (the world model must see off-expert states), always renders
+#: depth, and ends episodes at the first obstacle contact as the paper's Phase 1 does.
 COLLECT_ROLLOUT = Group(
     RolloutOptions,
     "Rollout",
-    defaults={"exploration": "all"},
+    defaults={"exploration": "all", "contact_terminates": CONTACT_TERMINATES},
     omit={"depth": "a dataset records the depth camera, so collect always renders it"},
+    helps={
+        "contact_terminates": "End an episode at the first obstacle contact, as the paper's Phase 1 collection "
+        "does (on by default here); --no-contact-terminates also records what follows a touch. Stored with "
+        "every episode: --resume must keep it."
+    },
 )

@@ -11,6 +11,9 @@ pool, see benchmarks/RESULTS.md); finished episodes come back in plan order and 
 main process stores them while the workers simulate on. Episodes travel through files, not the
 pool's pipe, so a worker never waits for the parent (busy writing, holding the GIL) to drain a 4 MB
 episode. Measured with one worker: 0.84-0.87x the sim-only loop with files, 0.80x through the pipe.
+
+Episodes end at the first obstacle contact by default (:data:`CONTACT_TERMINATES`), as the paper's
+Phase 1 does; every episode records whether they did, and ``--resume`` refuses to mix the two.
 """
 
 from __future__ import annotations
@@ -27,8 +30,14 @@ from dwmp_data.episodes import PHASES, EpisodeData, EpisodeMeta, EpisodeRecorder
 from dwmp_data.errors import DatasetError, MissingError, UsageError
 from dwmp_data.policy import Policy
 from dwmp_data.rollout import EpisodeResult, run_episode
+from dwmp_data.sim.contacts import events_to_json
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import SceneRecord, check_split, make_scene, parse_families
+
+#: ``dwmp collect``'s default: the paper's Phase 1 collects its pretraining data in an environment
+#: that "resets when the robot collides with obstacles or reaches the target", so a dataset holds
+#: no frames of a robot pushing through an obstacle, and a success in it is a clean one.
+CONTACT_TERMINATES = True
 
 
 @dataclass(frozen=True)
@@ -64,7 +73,9 @@ def item_scene(item: PlanItem) -> SceneRecord:
     return make_scene(item.family, item.split, item.seed, item.difficulty)
 
 
-def episode_meta(item: PlanItem, scene: SceneRecord, res: EpisodeResult, policy_id: str, phase: str) -> EpisodeMeta:
+def episode_meta(
+    item: PlanItem, scene: SceneRecord, res: EpisodeResult, policy_id: str, phase: str, contact_terminates: bool
+) -> EpisodeMeta:
     """The metadata of plan item ``item``'s episode (also ``vec_rollout``'s)."""
     return EpisodeMeta(
         plan_index=item.index,
@@ -80,6 +91,8 @@ def episode_meta(item: PlanItem, scene: SceneRecord, res: EpisodeResult, policy_
         exploration=-1 if res.exploration is None else int(res.exploration),
         contact_steps=res.contact_steps,
         episode_return=res.episode_return,
+        contact_terminates=contact_terminates,
+        contacts=events_to_json(res.contacts),
     )
 
 
@@ -88,7 +101,7 @@ def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> 
     scene = item_scene(item)
     rec = EpisodeRecorder()
     res = run_episode(env, policy, scene, item.seed, on_step=rec)
-    return rec.finish(episode_meta(item, scene, res, policy.policy_id, phase))
+    return rec.finish(episode_meta(item, scene, res, policy.policy_id, phase, env.cfg.contact_terminates))
 
 
 # ------------------------------------------------------------------ worker processes
@@ -168,8 +181,19 @@ def _plan_key(row_or_item) -> tuple:
     return (g("family"), g("split"), int(g("seed")), round(float(g("difficulty")), 6))
 
 
-def pending_items(plan: CollectPlan, episodes: int, existing: list[dict], policy_id: str | None = None) -> list[PlanItem]:
-    """Plan items not yet in the dataset; refuses a dataset collected with other arguments."""
+def _flag(contact_terminates) -> str:
+    return "--contact-terminates" if contact_terminates else "--no-contact-terminates"
+
+
+def pending_items(
+    plan: CollectPlan,
+    episodes: int,
+    existing: list[dict],
+    policy_id: str | None = None,
+    contact_terminates: bool | None = None,
+) -> list[PlanItem]:
+    """Plan items not yet in the dataset; refuses a dataset collected with other arguments
+    (``policy_id``, ``contact_terminates``: None accepts any)."""
     done = {}
     for row in existing:
         i = row.get("plan_index")
@@ -185,6 +209,13 @@ def pending_items(plan: CollectPlan, episodes: int, existing: list[dict], policy
             )
         if policy_id is not None and row.get("policy_id") != policy_id:
             raise DatasetError(f"the dataset was collected by {row.get('policy_id')!r}, not {policy_id!r}")
+        stored = row.get("contact_terminates")
+        if contact_terminates is not None and (stored is None or bool(stored) != contact_terminates):
+            had = "does not record whether contact ended" if stored is None else f"was collected with {_flag(stored)}"
+            raise DatasetError(
+                f"the dataset {had} (episode {row['episode_index']}), this run has {_flag(contact_terminates)}; "
+                "resume with the original flag, or collect into another --repo-id"
+            )
         if i in done:
             raise DatasetError(f"plan index {i} appears twice in the dataset (episodes {done[i]} and {row['episode_index']})")
         done[i] = row["episode_index"]
@@ -223,7 +254,7 @@ def collect_to_dataset(
     probe_id = policy_factory().policy_id if resume else None
     # Checks and crash recovery first; lerobot is opened once the workers are simulating.
     writer = EpisodeWriter(path, repo_id, "resume" if resume else "create", checkpoint_s, log=log, lazy=True)
-    items = pending_items(plan, episodes, episode_table(path) if resume else [], probe_id)
+    items = pending_items(plan, episodes, episode_table(path) if resume else [], probe_id, env_cfg.contact_terminates)
     skipped = episodes - len(items)
     if on_start is not None:
         on_start(skipped)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import io
 from collections import Counter, defaultdict
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,8 @@ from dwmp_data.episodes import PHASES
 from dwmp_data.errors import DatasetError
 from dwmp_data.features import DEPTH_KEY, DONE_KEY, FLOAT_KEYS, META_COLUMNS
 from dwmp_data.lerobot_io import check_schema, column_numpy, data_files, episode_table, read_info
+from dwmp_data.rollout import is_clean_success
+from dwmp_data.sim.contacts import contact_breakdown, events_from_json
 from dwmp_data.sim.env import OUTCOMES
 from dwmp_data.sim.scenes import FAMILIES, SPLITS
 from dwmp_data.spec import DEPTH_FAR
@@ -31,16 +34,19 @@ def dataset_info(path: Path) -> dict:
     path = Path(path)
     info = read_info(path)
     eps = episode_table(path)
-    fams: dict[str, dict] = defaultdict(lambda: {"episodes": 0, "frames": 0, "success": 0, "contact": 0})
+    fams: dict[str, dict] = defaultdict(lambda: {"episodes": 0, "frames": 0, "clean_success": 0, "success": 0, "contact": 0})
     for r in eps:
         f = fams[r.get("family") or "?"]
         f["episodes"] += 1
         f["frames"] += r["length"]
+        f["clean_success"] += is_clean_success(r.get("outcome"), r.get("contact_steps"))
         f["success"] += r.get("outcome") == "success"
         f["contact"] += (r.get("contact_steps") or 0) > 0
     families = {
-        k: {**v, "success_rate": v["success"] / v["episodes"], "contact_rate": v["contact"] / v["episodes"]}
-        for k, v in fams.items()
+        k: {**v, **{f"{c}_rate": v[c] / v["episodes"] for c in ("clean_success", "success", "contact")}} for k, v in fams.items()
+    }
+    contacts = {
+        k: contact_breakdown(events_from_json(r.get("contacts")) for r in eps if (r.get("family") or "?") == k) for k in fams
     }
     return {
         "path": str(path),
@@ -49,11 +55,25 @@ def dataset_info(path: Path) -> dict:
         "episodes": len(eps),
         "frames": sum(r["length"] for r in eps),
         "families": families,
+        "contacts": contacts,  # per family: which robot bodies touched which obstacles, in how many episodes
         "phases": dict(Counter(r.get("phase") for r in eps)),
         "splits": dict(Counter(r.get("split") for r in eps)),
         "features": {k: {"dtype": v["dtype"], "shape": list(v["shape"])} for k, v in info["features"].items()},
         "size_bytes": disk_size(path),
     }
+
+
+def episode_info(path: Path, episode: int) -> dict:
+    """One episode's metadata row (:func:`~dwmp_data.lerobot_io.episode_table`), its contacts as a
+    list of event dicts (None when the dataset predates them)."""
+    rows = {r["episode_index"]: r for r in episode_table(Path(path))}
+    if episode not in rows:
+        held = f"episodes 0..{len(rows) - 1}" if rows else "no episodes"
+        raise DatasetError(f"{path} has no episode {episode} (it holds {held})")
+    row = dict(rows[episode])
+    text = row.get("contacts")
+    row["contacts"] = None if text is None else [asdict(e) for e in events_from_json(text)]
+    return row
 
 
 def content_hash(path: Path) -> str:
@@ -114,6 +134,7 @@ def validate(path: Path, max_problems: int = 50) -> list[str]:
     except DatasetError as e:
         return [str(e)]
     fps = info["fps"]
+    meta_columns = [c for c in META_COLUMNS if c in info["features"]]  # a dataset may predate LATER_META_COLUMNS
     try:
         files = data_files(path)
     except DatasetError as e:
@@ -146,11 +167,11 @@ def validate(path: Path, max_problems: int = 50) -> list[str]:
         if (off > 1e-4).any():
             bad(f"{f.name}: {int((off > 1e-4).sum())} timestamp(s) differ from frame_index/fps (worst {off.max():.4f} s)")
         done = t.column(DONE_KEY).to_numpy(zero_copy_only=False)
-        metas = {c: t.column(c).to_pylist() for c in META_COLUMNS}
+        metas = {c: t.column(c).to_pylist() for c in meta_columns}
         for i in range(len(ep)):
             e = int(ep[i])
             ep_frames[e].append((int(idx[i]), int(fi[i]), bool(done[i])))
-            row = {c: metas[c][i] for c in META_COLUMNS}
+            row = {c: metas[c][i] for c in meta_columns}
             first = meta_values.setdefault(e, row)
             if row != first:
                 bad(f"episode {e}: episode metadata changes within the episode")
@@ -176,9 +197,14 @@ def validate(path: Path, max_problems: int = 50) -> list[str]:
         if lengths is not None and lengths.get(e) != len(fr):
             bad(f"episode {e}: meta/episodes says length {lengths.get(e)}, data has {len(fr)} frames")
         m = meta_values.get(e, {})
-        missing = [c for c in META_COLUMNS if m.get(c) is None]
+        missing = [c for c in meta_columns if m.get(c) is None]
         if missing:
             bad(f"episode {e}: metadata missing {missing}")
+        if m.get("episode.contacts") is not None:
+            try:
+                events_from_json(m["episode.contacts"])
+            except (ValueError, TypeError) as err:
+                bad(f"episode {e}: episode.contacts is not a list of contact events ({type(err).__name__})")
         if m.get("episode.phase") not in PHASES:
             bad(f"episode {e}: phase {m.get('episode.phase')!r} is not one of {PHASES}")
         if m.get("episode.phase") != "real":

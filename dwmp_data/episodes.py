@@ -45,6 +45,12 @@ class EpisodeMeta:
     exploration: int  # -1 when the policy has no exploration level
     contact_steps: int
     episode_return: float
+    #: Whether the first obstacle contact ended the episode (``EnvConfig.contact_terminates``);
+    #: None in a dataset written before dwmp recorded it.
+    contact_terminates: bool | None = False
+    #: JSON list of :class:`~dwmp_data.sim.contacts.ContactEvent`: which robot body touched which
+    #: obstacle, when; None in a dataset written before dwmp recorded them.
+    contacts: str | None = "[]"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)

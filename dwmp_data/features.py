@@ -119,7 +119,13 @@ META_COLUMNS: dict[str, tuple[str, str]] = {
     "episode.phase": ("string", "phase"),
     "episode.exploration": ("int64", "exploration"),
     "episode.contact_steps": ("int64", "contact_steps"),
+    "episode.contact_terminates": ("bool", "contact_terminates"),
+    "episode.contacts": ("string", "contacts"),  # JSON: which robot body touched which obstacle, when
 }
+#: Metadata columns added after the first datasets were written. A dataset without them still
+#: reads and validates (their values are then unknown, None), but takes no new episodes: resuming it
+#: would mix episodes that record them with episodes that do not.
+LATER_META_COLUMNS: tuple[str, ...] = ("episode.contact_terminates", "episode.contacts")
 
 
 def dataset_columns(teacher_action: bool = False) -> tuple[Feature, ...]:

@@ -161,8 +161,9 @@ def run_episodes(
             info.contact_steps,
             float(ep.total),
             level,
+            sims[slot].contact_events(),
         )
-        data = ep.rec.finish(episode_meta(ep.item, ep.scene, res, policy.policy_id, phase))
+        data = ep.rec.finish(episode_meta(ep.item, ep.scene, res, policy.policy_id, phase, env_cfg.contact_terminates))
         finished[ep.position] = data
         if on_episode is not None:
             on_episode(data)

@@ -48,7 +48,7 @@ from dwmp_data.episodes import EpisodeData
 from dwmp_data.errors import DatasetError, ExistsError, MissingError, UsageError
 from dwmp_data.features import DEPTH_KEY, MODEL_KEYS, TEACHER_ACTION_KEY
 from dwmp_data.lerobot_io import EpisodeWriter, episode_table
-from dwmp_data.rollout import EpisodeResult, summarise
+from dwmp_data.rollout import EpisodeResult, is_clean_success, summarise
 from dwmp_data.sampler import FrameStore, WindowSampler, read_dataset_episodes
 from dwmp_data.signals import StopRequest
 from dwmp_data.sim.env import EnvConfig
@@ -409,9 +409,7 @@ def finetune_student(
                 "rollout_s": t_roll,
                 "update_s": time.perf_counter() - t1,
                 "train_success": float(np.mean([e.meta.outcome == "success" for e in episodes])),
-                "train_clean_success": float(
-                    np.mean([e.meta.outcome == "success" and e.meta.contact_steps == 0 for e in episodes])
-                ),
+                "train_clean_success": float(np.mean([is_clean_success(e.meta.outcome, e.meta.contact_steps) for e in episodes])),
                 "buffer_frames": buffer.frames,
                 "val_depth_mse": val_depth_mse(model, val),
                 **wm_terms,

@@ -62,15 +62,47 @@ def synthetic_episode():
 TINY = dict(families=("ceil", "narrow"), split="seen", seed=0, episodes=4)
 
 
+class BlindWalker:
+    """A policy that walks straight ahead on the walking policy, blind to obstacles: it touches any
+    slit narrower than the robot (0.56 m), whatever the teacher learns to do."""
+
+    policy_id = "test/blind-walker"
+
+    def __init__(self):
+        from dwmp_data.teachers.walking import WalkingController
+
+        self.walk = WalkingController()
+
+    def reset(self, scene, seed):
+        self.walk.reset()
+
+    def act(self, obs):
+        import numpy as np
+
+        return self.walk.act(obs.state, np.array([0.5, 0.0, 0.0]))
+
+    @property
+    def gait_phase(self):
+        return self.walk.phase
+
+
+def collect_env():
+    """The env ``dwmp collect`` runs with by default (depth on, episodes end at the first contact)."""
+    from dwmp_data.collect import CONTACT_TERMINATES
+    from dwmp_data.sim.env import EnvConfig
+
+    return EnvConfig(contact_terminates=CONTACT_TERMINATES)
+
+
 def collect_tiny(path, workers: int = 0, episodes: int = TINY["episodes"]):
-    """A small real dataset: the privileged teacher with all exploration levels, written by dwmp."""
+    """A small real dataset: the privileged teacher with all exploration levels, written by dwmp
+    with ``dwmp collect``'s defaults (the CLI's data must hash the same)."""
     from cli.policies import policy_factory
     from dwmp_data.collect import CollectPlan, collect_to_dataset
-    from dwmp_data.sim.env import EnvConfig
 
     plan = CollectPlan(TINY["families"], TINY["split"], TINY["seed"])
     return collect_to_dataset(
-        plan, episodes, policy_factory("teacher", "all"), EnvConfig(), workers, path, "local/tiny", log=lambda *_: None
+        plan, episodes, policy_factory("teacher", "all"), collect_env(), workers, path, "local/tiny", log=lambda *_: None
     )
 
 

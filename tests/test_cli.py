@@ -53,14 +53,40 @@ def test_missing_assets_say_how_to_get_them(tmp_path):
 def test_eval_prints_table_and_writes_json(tmp_path, g1_assets):
     out = tmp_path / "res.json"
     r = dwmp(
-        "eval", "--policy", "teacher", "--scenes", "ceil", "--split", "seen", "--episodes", "1", "--seed", "0", "--json", str(out)
-    )
+        "eval", "--policy", "teacher", "--scenes", "ceil", "--split", "seen", "--episodes", "1", "--seed", "0", "--json", str(out),
+        env={"COLUMNS": "200"},
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr
-    assert "ceil" in r.stdout and "success" in r.stdout
+    header = next(line for line in r.stdout.splitlines() if "family" in line)
+    assert header.index("clean success") < header.index("success (contacts allowed)") < header.index("contact ")
+    assert "clean success 1.00 (contacts allowed 1.00)" in r.stderr  # the progress bar's headline
     data = json.loads(out.read_text())
     assert data["summary"]["ceil"]["episodes"] == 1
-    assert data["summary"]["ceil"]["success"] == 1.0
-    assert data["results"][0]["family"] == "ceil"
+    assert data["summary"]["ceil"]["success"] == data["summary"]["ceil"]["clean_success"] == 1.0
+    assert data["results"][0]["family"] == "ceil" and data["results"][0]["contacts"] == [] and data["contacts"] == {"ceil": []}
+
+
+def test_eval_tables_put_clean_success_first_and_name_what_touched():
+    """Clean success differs from success with contacts allowed here, so the columns cannot be confused."""
+    from rich.console import Console
+
+    from cli.eval_cmd import contacts_table, results_table
+    from dwmp_data.rollout import EpisodeResult, contact_summary, summarise
+    from dwmp_data.sim.contacts import ContactEvent
+
+    clean = EpisodeResult("bar", "seen", 0, "success", 200, 0, 1.0, None)
+    foot = ContactEvent("left_ankle_roll_link", "bar0", 90, 95, 4)
+    results = [clean, EpisodeResult("bar", "seen", 1, "success", 210, 4, 0.5, None, (foot,))] + [clean] * 2
+    summary = summarise(results)
+    console = Console(record=True, width=200)
+    console.print(results_table(summary, "t"), contacts_table(contact_summary(results), summary))
+    text = console.export_text()
+    row = next(line for line in text.splitlines() if line.startswith("│ bar") and "0.75" in line)
+    cells = [c.strip() for c in row.strip("│").split("│")]
+    assert cells[:6] == ["bar", "4", "0.75", "1.00", "0.25", "0.00"]  # clean, with contacts allowed, contact, fall
+    touched = next(line for line in text.splitlines() if "left_ankle_roll_link" in line)
+    assert [c.strip() for c in touched.strip("│").split("│")] == ["bar", "bar", "left_ankle_roll_link", "1/4", "4"]
+    assert contacts_table(contact_summary([clean]), summarise([clean])) is None
 
 
 def test_scene_prints_a_record():

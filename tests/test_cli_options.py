@@ -35,7 +35,13 @@ EXEMPT = {
     ("collect", "rollout", "depth"),  # a dataset records depth, so collect always renders it
 }
 #: Where a command's default differs from the dataclass on purpose.
-OWN_DEFAULTS = {("collect", "rollout", "exploration"): "all", ("eval-wm", "cfg", "part"): "all"}
+OWN_DEFAULTS = {
+    ("collect", "rollout", "exploration"): "all",
+    ("collect", "rollout", "contact_terminates"): True,  # the paper's Phase 1 resets at a collision
+    ("eval-wm", "cfg", "part"): "all",
+}
+#: Where a command explains its own default in its own help text.
+OWN_HELPS = {("collect", "rollout", "contact_terminates"), ("eval", "rollout", "contact_terminates")}
 #: A valid value, different from every default, for each field a number or flag cannot be derived for.
 OTHER = {
     "kind": "vae",
@@ -93,7 +99,8 @@ def test_every_field_is_an_option_with_the_dataclass_default(name):
             continue
         assert f.name not in g.omit, f"{name}: {key}.{f.name} is omitted; add it to EXEMPT with its reason if on purpose"
         p = params[g.param(f)]
-        assert g.option(f) in p.opts and p.help == f.metadata["help"]
+        assert g.option(f) in p.opts and p.help == g.help(f)
+        assert (p.help != f.metadata["help"]) == ((name, key, f.name) in OWN_HELPS), f"{name}: {g.option(f)} help"
         want = OWN_DEFAULTS.get((name, key, f.name), f.default)
         if (name, key, f.name) in OWN_DEFAULTS:
             seen_own[(name, key, f.name)] = want
@@ -177,13 +184,13 @@ def test_collect_and_eval_share_the_rollout_options(tmp_path, monkeypatch):
         "teacher:ppo",
         "--no-depth-noise",
         "--depth-latency",
-        "--contact-terminates",
+        "--no-contact-terminates",
     ]
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output
     plan, env = seen["plan"], seen["env_cfg"]
     assert (plan.families, plan.split, plan.seed, plan.difficulty) == (("bar",), "unseen", 3, 0.5)
-    assert not env.depth.noise.enabled and env.depth.noise.latency_frames == 1 and env.contact_terminates and env.render_depth
+    assert not env.depth.noise.enabled and env.depth.noise.latency_frames == 1 and not env.contact_terminates and env.render_depth
     assert seen["factory"].args[0].walking_policy == "ppo" and seen["factory"].args[1] == parse_levels(
         "all"
     )  # collect's own default

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import TINY, collect_tiny
+from conftest import TINY, BlindWalker, collect_env, collect_tiny
 
 from dwmp_data.collect import CollectPlan, simulate
 from dwmp_data.dataset_check import content_hash, validate
@@ -54,7 +54,7 @@ def test_stock_lerobot_reads_what_was_simulated(tiny_dataset):
     from cli.policies import make_policy
 
     item = CollectPlan(TINY["families"], TINY["split"], TINY["seed"]).item(1)
-    ep = simulate(item, G1ObstacleEnv(EnvConfig()), make_policy("teacher", "all"), "teacher")
+    ep = simulate(item, G1ObstacleEnv(collect_env()), make_policy("teacher", "all"), "teacher")
     row = episode_table(tiny_dataset)[1]
     assert row["length"] == len(ep) and row["family"] == "narrow" and row["seed"] == item.seed
     for t in (0, 7, len(ep) - 1):
@@ -224,8 +224,56 @@ def test_workers_zero_and_resume_api(tmp_path, tiny_hash):
 
     plan = CollectPlan(TINY["families"], TINY["split"], TINY["seed"])
     res = collect_to_dataset(
-        plan, 4, policy_factory("teacher", "all"), EnvConfig(), 0, path, "local/tiny", resume=True, log=lambda *_: None
+        plan, 4, policy_factory("teacher", "all"), collect_env(), 0, path, "local/tiny", resume=True, log=lambda *_: None
     )
     assert (res.skipped, res.written) == (2, 2)
     assert content_hash(path) == tiny_hash
     assert os.environ.get("HF_HUB_OFFLINE") == "1"
+
+
+def test_collect_ends_an_episode_at_the_first_contact_unless_told_not_to(tmp_path, g1_assets, monkeypatch):
+    import dataclasses
+    import types
+
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from dwmp_data.collect import collect_to_dataset
+    from dwmp_data.sim.contacts import events_from_json
+
+    configs = []
+
+    def fake_collect(plan, episodes, factory, env_cfg, *a, **kw):
+        configs.append(env_cfg)
+        return types.SimpleNamespace(skipped=0, written=0, frames=0, interrupted=False)
+
+    monkeypatch.setattr("cli.collect_cmd.collect_to_dataset", fake_collect)
+    for extra in ([], ["--no-contact-terminates"]):
+        r = CliRunner().invoke(app, ["collect", "--root", str(tmp_path), *extra])
+        assert r.exit_code == 0, r.output
+    default, opt_out = (dataclasses.replace(c, max_time_s=8.0) for c in configs)
+    assert default.contact_terminates and not opt_out.contact_terminates
+    # what each does to a real episode, written by dwmp collect's own path
+    plan = CollectPlan(("narrow",), "seen", 0)
+    path = tmp_path / "local" / "blind"
+    collect_to_dataset(plan, 1, BlindWalker, default, 0, path, "local/blind", log=lambda *_: None)
+    row = episode_table(path)[0]
+    events = events_from_json(row["contacts"])
+    assert row["outcome"] == "contact" and row["contact_steps"] == 1 and row["contact_terminates"] is True
+    assert events and all(e.first_step == e.last_step == row["length"] - 1 and e.steps == 1 for e in events)
+    assert {e.obstacle for e in events} <= {"narrow0:wall_left", "narrow0:wall_right"} and all(
+        e.body.endswith("_link") for e in events
+    )
+    assert validate(path) == []
+    ep = simulate(plan.item(0), G1ObstacleEnv(opt_out), BlindWalker(), "teacher")
+    assert ep.meta.outcome != "contact" and ep.meta.contact_steps > 1 and len(ep) > row["length"]
+    assert ep.meta.contact_terminates is False and len(events_from_json(ep.meta.contacts)) > len(events)
+
+
+def test_resume_refuses_another_contact_setting(tiny_dataset, tiny_hash):
+    root = tiny_dataset.parent.parent
+    r = subprocess.run(collect_cli(root, "--resume", "--no-contact-terminates"), capture_output=True, text=True, timeout=300)
+    err = " ".join(r.stderr.split())
+    assert r.returncode == 2 and "error: the dataset was collected with --contact-terminates" in err, r.stderr[-2000:]
+    assert "this run has --no-contact-terminates" in err and "Traceback" not in r.stderr
+    assert content_hash(tiny_dataset) == tiny_hash

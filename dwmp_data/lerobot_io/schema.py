@@ -10,7 +10,15 @@ import json
 from pathlib import Path
 
 from dwmp_data.errors import DatasetError
-from dwmp_data.features import DEPTH_KEY, EPISODE_KEYS, LEROBOT_COLUMNS, TEACHER_ACTION_KEY, dataset_features, has_teacher_action
+from dwmp_data.features import (
+    DEPTH_KEY,
+    EPISODE_KEYS,
+    LATER_META_COLUMNS,
+    LEROBOT_COLUMNS,
+    TEACHER_ACTION_KEY,
+    dataset_features,
+    has_teacher_action,
+)
 from dwmp_data.spec import CONTROL_HZ, DEPTH_SHAPE
 
 ROBOT_TYPE = "unitree_g1_29dof"
@@ -42,11 +50,15 @@ def read_info(path: Path) -> dict:
         raise DatasetError(f"{info_path} is corrupt ({e})") from e
 
 
-def check_schema(path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE, teacher_action: bool | None = None) -> bool:
+def check_schema(
+    path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE, teacher_action: bool | None = None, appending: bool = False
+) -> bool:
     """Raise DatasetError listing the differences if ``path`` is not a dwmp dataset of this schema.
 
     ``teacher_action``: whether the dataset must store the teacher's labels (``action.teacher``), or
     None for its own choice (a teacher dataset is checked as one, a student dataset as one).
+    ``appending``: episodes are to be added, so the dataset must hold every column this dwmp writes;
+    to be read it may lack the :data:`~dwmp_data.features.LATER_META_COLUMNS`.
     Returns whether it stores them."""
     info = read_info(path)
     feats = info.get("features", {})
@@ -62,6 +74,14 @@ def check_schema(path: Path, depth_shape: tuple[int, int] = DEPTH_SHAPE, teacher
         )
     have, want = _schema_signature(feats), _schema_signature(dataset_features(depth_shape, own))
     diffs = [k for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k)]
+    older = [k for k in diffs if k in LATER_META_COLUMNS and k not in have]
+    if older and len(older) == len(diffs):
+        if not appending:
+            return own
+        raise DatasetError(
+            f"{path} was written before dwmp recorded {', '.join(older)}; it still reads and validates, "
+            "but new episodes cannot be appended to it. Use another --root/--repo-id; nothing was changed."
+        )
     if diffs:
         detail = "; ".join(f"{k}: have {have.get(k, 'missing')}, want {want.get(k, 'missing')}" for k in diffs[:3])
         raise DatasetError(

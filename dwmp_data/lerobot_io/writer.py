@@ -82,7 +82,7 @@ class EpisodeWriter:
                 raise DatasetError(f"{self.path} already exists; pass --resume to continue it, or choose another --repo-id")
             self.teacher_action = bool(teacher_action)
         elif mode == "resume":
-            self.teacher_action = check_schema(self.path, depth_shape, teacher_action)
+            self.teacher_action = check_schema(self.path, depth_shape, teacher_action, appending=True)
             if needs_recovery(self.path):
                 recover(self.path, log)
         else:

@@ -524,7 +524,7 @@ def import_logs(
     if append:
         if not dest.exists():
             raise MissingError(f"--append: {dest} does not exist (drop --append to create it)")
-        check_schema(dest)
+        check_schema(dest, appending=True)
     elif dest.exists():
         raise ExistsError(f"{dest} already exists; pass --append to add these logs to it, or choose another --repo-id")
     logs = []

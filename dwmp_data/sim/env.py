@@ -7,7 +7,8 @@ Observations follow the wire format in :mod:`dwmp_data.spec`.
 Terminations (checked after every control step): fall (pelvis below ``fall_height`` or tilt over
 ``fall_tilt_deg``), target reached (planar distance under ``success_radius``), timeout
 (``max_time_s``); obstacle contact is counted every step and ends the episode only when
-``contact_terminates`` is set.
+``contact_terminates`` is set. Which robot body touched which obstacle, and when, is kept per
+episode (:meth:`G1ObstacleEnv.contact_events`, :mod:`dwmp_data.sim.contacts`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from dwmp_data.sim.contacts import ContactEvent, ContactLog
 from dwmp_data.sim.depth import DepthCamera, DepthConfig, apply_noise
 from dwmp_data.sim.rewards import RewardConfig, task_reward
 from dwmp_data.sim.robot import ModelIndex, build_model, build_world_model, reset_data
@@ -90,6 +92,7 @@ class G1ObstacleEnv:
         self._prim_table = scene.primitive_table().reshape(-1)
         self._obstacle_mask = np.zeros(self.m.ngeom, bool)
         self._obstacle_mask[self.idx.obstacle_geoms] = True
+        self._contacts = ContactLog(self.m, self.idx.obstacle_geoms, scene.obstacle_names())
         self.step_count = 0
         self.contact_steps = 0
         self.prev_action = self.d.qpos[self.idx.qpos_adr].astype(np.float32)
@@ -159,7 +162,15 @@ class G1ObstacleEnv:
         if n == 0 or not len(self.idx.obstacle_geoms):
             return False
         g = self.d.contact.geom[:n]
-        return bool(np.any(self._obstacle_mask[g[:, 0]] | self._obstacle_mask[g[:, 1]]))
+        hit = self._obstacle_mask[g[:, 0]] | self._obstacle_mask[g[:, 1]]
+        if not hit.any():
+            return False
+        self._contacts.record(self.step_count - 1, g[hit], self._obstacle_mask)
+        return True
+
+    def contact_events(self) -> tuple[ContactEvent, ...]:
+        """This episode's contacts so far: per (robot body, obstacle) pair, first and last step and steps in contact."""
+        return self._contacts.events()
 
     def _update_depth(self) -> None:
         if not self.cfg.render_depth:

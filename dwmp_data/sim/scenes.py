@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -34,6 +35,9 @@ FAMILY_COMPONENTS: dict[str, tuple[str, ...]] = {
     "mbar": ("bar", "narrow"),
     "mceilbar": ("bar", "ceil", "narrow"),
 }
+#: The primitives each component kind expands into, in :meth:`Component.primitives`' order (a slit
+#: is two walls: the right one, then the left one, looking along the obstacle's normal).
+COMPONENT_PARTS: dict[str, tuple[str, ...]] = {"ceil": ("",), "bar": ("",), "narrow": ("wall_right", "wall_left")}
 #: The slit of the multi-obstacle families is fixed at 0.9 m (HumanoidPF).
 MULTI_SLIT = 0.9
 SPAN_Y = 1.0  # half width of every obstacle across the path
@@ -159,6 +163,17 @@ class SceneRecord:
     @classmethod
     def from_json(cls, text: str) -> SceneRecord:
         return cls.from_dict(json.loads(text))
+
+    def obstacle_names(self) -> tuple[str, ...]:
+        """A readable name per primitive, for contact reports: the component's kind, its index among
+        the components of that kind, and the part of a two-wall slit (``bar0``, ``narrow0:wall_left``)."""
+        names, count = [], Counter()
+        for c in self.components:
+            names += [f"{c.kind}{count[c.kind]}" + (f":{part}" if part else "") for part in COMPONENT_PARTS[c.kind]]
+            count[c.kind] += 1
+        if len(names) != len(self.primitives):  # primitives stored without the components they came from
+            return tuple(f"obstacle{i}" for i in range(len(self.primitives)))
+        return tuple(names)
 
     def primitive_table(self) -> np.ndarray:
         """(MAX_PRIMITIVES, len(OBSTACLE_FIELDS)) rows for the privileged observation."""
