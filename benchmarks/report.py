@@ -98,19 +98,40 @@ def _teacher_eval(r: dict, args: dict) -> list[str]:
     for x in r["rows"]:
         diff = "0 (default)" if x["what"] == "default" else f"{x['difficulty']:.1f} ({x['what']})"
         rows.append(
-            [x["family"], x["split"], diff, str(x["episodes"])]
-            + [f"{x[k]:.2f}" for k in ("success", "contact", "fall", "timeout", "clean_success")]
+            [x["family"], x["split"], diff, str(x["episodes"]), f"**{x['clean_success']:.2f}**"]
+            + [f"{x[k]:.2f}" for k in ("success", "contact", "fall", "timeout")]
+            + [touched(x.get("contacts"), x["episodes"])]
         )
         if x["what"] == "default":
             default.append(x)
-    out = table(["family", "split", "difficulty", "episodes", "success", "contact", "fall", "timeout", "clean success"], rows)
-    low = min(x["success"] for x in default)
-    lowest = ", ".join(f"{x['family']} {x['split']}" for x in default if x["success"] == low)
+    head = [
+        "family",
+        "split",
+        "difficulty",
+        "episodes",
+        "clean success",
+        "success (contacts allowed)",
+        "contact",
+        "fall",
+        "timeout",
+    ]
+    out = table([*head, "who touched what (episodes)"], rows)
+    low = min(x["clean_success"] for x in default)
+    lowest = ", ".join(f"{x['family']} {x['split']}" for x in default if x["clean_success"] == low)
     return out + [
         "",
-        f"Target ≥ {r['target_success']:g} success on every family at the default difficulty, seen and unseen: "
+        f"Target ≥ {r['target_success']:g} clean success on every family at the default difficulty, seen and unseen: "
         f"**{verdict(low, r['target_success'])}** (lowest: {low:.2f}, {lowest}).",
     ]
+
+
+def touched(contacts: list[dict] | None, episodes: int, top: int = 3) -> str:
+    """The most frequent (obstacle, robot body) contacts of a row, e.g. ``bar: left_ankle_roll_link 20/20``."""
+    if contacts is None:
+        return "not recorded"
+    if not contacts:
+        return "none"
+    return "; ".join(f"{c['obstacle']}: {c['body']} {c['episodes']}/{episodes}" for c in contacts[:top])
 
 
 @renders("collect_speed")

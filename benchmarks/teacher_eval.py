@@ -1,6 +1,10 @@
 """Teacher success per family and difficulty, seen and unseen; prints a markdown table and writes
 benchmarks/results/teacher_eval.json (the source of RESULTS.md's table).
 
+Clean success (reached the target without touching an obstacle, the paper's count) is the headline;
+success with contacts allowed is beside it, and the contact breakdown says which robot bodies touched
+which obstacles. Contact does not end an episode here, so one run gives both rates.
+
     python benchmarks/teacher_eval.py [--episodes 20] [--hard-episodes 10]
 """
 
@@ -10,7 +14,7 @@ import argparse
 
 import _record
 
-from dwmp_data.rollout import evaluate, summarise
+from dwmp_data.rollout import contact_summary, evaluate, summarise
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import FAMILIES
 from dwmp_data.teachers.teacher import PrivilegedTeacher
@@ -23,7 +27,7 @@ HARD = [
     ("narrow", 0.5, "0.33 m slit"),
     ("narrow", 1.0, "0.25 m slit"),
 ]
-#: Issue 2's target: success on every family at the default difficulty, seen and unseen.
+#: Issue 12's target: clean success on every family at the default difficulty, seen and unseen.
 TARGET_SUCCESS = 0.9
 
 
@@ -38,17 +42,22 @@ def main() -> None:
     teacher, cfg = PrivilegedTeacher(), EnvConfig()
     rows = []
     for split in ("seen", "unseen"):
-        for fam, s in summarise(evaluate(teacher, list(FAMILIES), split, args.episodes, args.seed, 0.0, cfg)).items():
-            rows.append({"family": fam, "split": split, "difficulty": 0.0, "what": "default", **s})
+        res = evaluate(teacher, list(FAMILIES), split, args.episodes, args.seed, 0.0, cfg)
+        touched = contact_summary(res)
+        for fam, s in summarise(res).items():
+            rows.append({"family": fam, "split": split, "difficulty": 0.0, "what": "default", **s, "contacts": touched[fam]})
     for fam, diff, what in HARD:
-        s = summarise(evaluate(teacher, [fam], "seen", args.hard_episodes, args.seed, diff, cfg))[fam]
-        rows.append({"family": fam, "split": "seen", "difficulty": diff, "what": what, **s})
-    print("| family | split | difficulty | episodes | success | contact | fall | timeout | clean success |")
+        res = evaluate(teacher, [fam], "seen", args.hard_episodes, args.seed, diff, cfg)
+        s = summarise(res)[fam]
+        rows.append(
+            {"family": fam, "split": "seen", "difficulty": diff, "what": what, **s, "contacts": contact_summary(res)[fam]}
+        )
+    print("| family | split | difficulty | episodes | clean success | success (contacts allowed) | contact | fall | timeout |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['family']} | {r['split']} | {r['difficulty']:.1f} ({r['what']}) | {r['episodes']} | {r['success']:.2f} "
-            f"| {r['contact']:.2f} | {r['fall']:.2f} | {r['timeout']:.2f} | {r['clean_success']:.2f} |"
+            f"| {r['family']} | {r['split']} | {r['difficulty']:.1f} ({r['what']}) | {r['episodes']} | {r['clean_success']:.2f} "
+            f"| {r['success']:.2f} | {r['contact']:.2f} | {r['fall']:.2f} | {r['timeout']:.2f} |"
         )
     _record.write(args.results, "teacher_eval", args, {"rows": rows, "target_success": TARGET_SUCCESS}, clock)
 

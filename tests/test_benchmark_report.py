@@ -47,6 +47,7 @@ def _teacher_record(tmp_path: Path, success: float) -> Path:
             "fall": 1 - s,
             "timeout": 0.0,
             "clean_success": s - 0.25,
+            "contacts": [{"obstacle": "bar", "body": "left_ankle_roll_link", "episodes": 1, "steps": 12}] if fam == "bar" else [],
         }
         for fam, s in (("ceil", 1.0), ("bar", success))
     ]
@@ -74,15 +75,17 @@ def test_renderer_rewrites_only_the_regions(tmp_path):
     assert text.startswith(PROSE_BEFORE) and PROSE_AFTER in text
     assert KEPT in text  # no JSON for it: kept as written, not an error
     assert "| stale | table |" not in text
-    assert "| bar | seen | 0 (default) | 4 | 0.75 | 0.25 | 0.25 | 0.00 | 0.50 |" in text
-    assert "**not met** (lowest: 0.75, bar seen)" in text  # the verdict comes from the numbers
+    # clean success leads, success with contacts allowed beside it, then who touched what
+    assert "| bar | seen | 0 (default) | 4 | **0.50** | 0.75 | 0.25 | 0.25 | 0.00 | bar: left_ankle_roll_link 1/4 |" in text
+    assert "| ceil | seen | 0 (default) | 4 | **0.75** | 1.00 | 0.25 | 0.00 | 0.00 | none |" in text
+    assert "**not met** (lowest: 0.50, bar seen)" in text  # the verdict comes from the clean numbers
     assert f"`{json.loads(results.read_text())['command']}`" in text  # and the exact command line
     assert report.main([*argv, "--check"]) == 0
 
     _teacher_record(tmp_path, success=1.0)  # a new run: the report is out of date again
     assert report.main([*argv, "--check"]) == 1
     assert report.main(argv) == 0
-    assert "**met** (lowest: 1.00, ceil seen, bar seen)" in md.read_text()
+    assert "**not met** (lowest: 0.75, ceil seen, bar seen)" in md.read_text()  # clean success is 0.25 below
 
 
 def test_results_without_a_region_or_renderer_are_errors(tmp_path):
