@@ -37,7 +37,16 @@ def episode_command(
     ),
     spawn: bool = typer.Option(False, "--spawn", help="Open the Rerun desktop viewer and stream the recording into it."),
     serve: bool = typer.Option(
-        False, "--serve", help="Serve the Rerun web viewer on localhost, print its address and keep serving until Ctrl-C."
+        False,
+        "--serve",
+        help="Serve the Rerun web viewer (on localhost unless --bind says otherwise), print its address and keep "
+        "serving until Ctrl-C. The recording is written completely first; Rerun's analytics are off for the "
+        "viewers dwmp starts.",
+    ),
+    bind: str = typer.Option(
+        "127.0.0.1",
+        help="--serve: address the web page and the gRPC stream listen on. The default serves this machine only; "
+        "0.0.0.0 lets anyone on the network read the recording (a warning says so).",
     ),
     web_port: int = typer.Option(9090, min=1, max=65535, help="--serve: port of the web viewer page."),
     grpc_port: int = typer.Option(9876, min=1, max=65535, help="--serve / --spawn: port of the Rerun gRPC stream."),
@@ -56,7 +65,9 @@ def episode_command(
     mode = "spawn" if spawn else "serve" if serve else "save"
     if mode == "save" and save is None:
         save = Path("out/inspect") / f"{dataset.name}_episode{episode}.rrd"
-    sink = Sink(mode, save, web_port=web_port, grpc_port=grpc_port)
+    sink = Sink(mode, save, web_port=web_port, grpc_port=grpc_port, bind=bind)
+    if mode == "serve" and sink.public:
+        console.print(f"[yellow]warning:[/] serving on {bind}: anyone who can reach this machine can read the recording")
     t0 = time.perf_counter()
     res = inspect_episode(dataset, episode, sink, checkpoint, context, horizon, log=console.print)
     dt = time.perf_counter() - t0
@@ -80,7 +91,10 @@ def episode_command(
         return
     out.print(f"serving the Rerun web viewer at {res.location}  (Ctrl-C to stop)", soft_wrap=True)
     try:
-        while True:
-            time.sleep(3600)
+        while res.sink.server.poll() is None:
+            time.sleep(0.5)
+        raise UsageError(f"the Rerun server stopped (exit code {res.sink.server.returncode})")
     except KeyboardInterrupt:
         console.print("stopped serving")
+    finally:
+        res.close()

@@ -32,11 +32,17 @@ web viewer.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
+import signal
 import socket
+import subprocess
 import sys
+import tempfile
+import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import quote
 
@@ -436,15 +442,21 @@ def episode_blueprint(
 SINKS = ("save", "spawn", "serve")
 
 
+#: Where a served viewer listens unless told otherwise: this machine only.
+LOCALHOST = "127.0.0.1"
+
+
 @dataclass(frozen=True)
 class Sink:
     """``save`` to an .rrd file (headless), ``spawn`` the desktop viewer, or ``serve`` the web
-    viewer on localhost (gRPC on ``grpc_port``, the viewer page on ``web_port``)."""
+    viewer (gRPC on ``grpc_port``, the viewer page on ``web_port``, both on ``bind``: localhost
+    unless widened on purpose)."""
 
     mode: str = "save"
     path: Path | None = None
     web_port: int = 9090
     grpc_port: int = 9876
+    bind: str = LOCALHOST
 
     def __post_init__(self):
         if self.mode not in SINKS:
@@ -454,19 +466,44 @@ class Sink:
                 raise UsageError("saving needs a file name (--save out.rrd)")
             if Path(self.path).is_dir():
                 raise UsageError(f"--save {self.path} is a directory; give a file name such as episode.rrd")
+        try:
+            socket.getaddrinfo(self.bind, None)
+        except (socket.gaierror, UnicodeError):
+            raise UsageError(f"--bind {self.bind!r} is not an address of this machine (e.g. 127.0.0.1, 0.0.0.0)") from None
+
+    @property
+    def public(self) -> bool:
+        """Whether the server is reachable from other machines."""
+        return self.bind not in (LOCALHOST, "localhost", "::1")
 
 
 @dataclass
 class Recording:
-    stream: rr.RecordingStream  # keep it alive while a spawned or served viewer reads from it
+    stream: rr.RecordingStream  # keep it alive while a spawned viewer reads from it
     location: str  # the .rrd path, the web viewer's address or the spawned viewer's gRPC address
+    server: subprocess.Popen | None = None  # the viewer process serving the recording (``serve``)
+    scratch: Path | None = field(default=None, repr=False)  # the served .rrd's directory
+
+    def close(self) -> None:
+        """Stop serving and remove the served copy of the recording."""
+        if self.server is not None and self.server.poll() is None:
+            # Its own process group: the `rerun` entry point is a wrapper that runs the viewer binary.
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.server.pid, signal.SIGTERM)
+            try:
+                self.server.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.server.pid, signal.SIGKILL)
+                self.server.wait()
+        if self.scratch is not None:
+            shutil.rmtree(self.scratch, ignore_errors=True)
 
 
-def _port_free(port: int) -> bool:
+def _port_free(port: int, host: str = "0.0.0.0") -> bool:
     with socket.socket() as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            s.bind(("0.0.0.0", port))
+            s.bind((host, port))
         except OSError:
             return False
     return True
@@ -477,11 +514,62 @@ def _viewer_executable() -> str | None:
     return str(exe) if exe.exists() else None
 
 
+def viewer_env() -> dict[str, str]:
+    """The environment for a Rerun viewer dwmp starts: its analytics off, without touching the
+    user's own Rerun settings (a dwmp-owned config directory, made once with Rerun's own
+    ``rerun analytics disable``)."""
+    home = Path(tempfile.gettempdir()) / f"dwmp-rerun-config-{os.getuid()}"
+    env = dict(os.environ, XDG_CONFIG_HOME=str(home))
+    exe = _viewer_executable()
+    if exe is not None and not (home / "rerun" / "analytics.json").exists():
+        subprocess.run([exe, "analytics", "disable"], env=env, capture_output=True, timeout=30, check=False)
+    return env
+
+
+def _serve(rrd: Path, sink: Sink, scratch: Path, stream: rr.RecordingStream) -> Recording:
+    """Serve a finished .rrd with Rerun's own server, bound to ``sink.bind`` (the Python API binds every interface)."""
+    exe = _viewer_executable()
+    if exe is None:
+        raise UsageError("the Rerun viewer executable is missing beside this Python; reinstall rerun-sdk")
+    cmd = [exe, "--serve-web", "--bind", sink.bind, "--web-viewer-port", str(sink.web_port), "--port", str(sink.grpc_port)]
+    log = scratch / "server.log"
+    with log.open("wb") as fh:
+        proc = subprocess.Popen([*cmd, str(rrd)], env=viewer_env(), stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+    host = "localhost" if not sink.public else socket.gethostname()
+    rec = Recording(stream, "", proc, scratch)
+    deadline = time.monotonic() + 30
+    probe = LOCALHOST if sink.bind in ("0.0.0.0", "::") else sink.bind
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            tail = log.read_text(errors="replace").strip().splitlines()[-3:]
+            rec.close()
+            raise UsageError(f"the Rerun server stopped at once: {' / '.join(tail) or 'no output'}")
+        with contextlib.suppress(OSError), socket.create_connection((probe, sink.web_port), timeout=1):
+            uri = f"rerun+http://{host}:{sink.grpc_port}/proxy"
+            rec.location = f"http://{host}:{sink.web_port}/?url={quote(uri, safe='')}"
+            return rec
+        time.sleep(0.2)
+    rec.close()
+    raise UsageError(f"the Rerun server did not open port {sink.web_port} within 30 s")
+
+
 def record(sink: Sink, blueprint: rrb.Blueprint, name: str, fill: Callable[[rr.RecordingStream], None]) -> Recording:
     """Open ``sink``, let ``fill`` log into it, and finish. A saved file appears only complete:
-    it is written under a temporary name and renamed at the end (removed if ``fill`` fails)."""
+    it is written under a temporary name and renamed at the end (removed if ``fill`` fails). A served
+    recording is written completely first, then served (call :meth:`Recording.close` to stop)."""
     rec = rr.RecordingStream(APP_ID)
     rec.send_recording_name(name)
+    if sink.mode == "serve":
+        for port, flag in ((sink.grpc_port, "--grpc-port"), (sink.web_port, "--web-port")):
+            if not _port_free(port, sink.bind):
+                raise UsageError(f"port {port} is in use; pass another {flag}")
+        scratch = Path(tempfile.mkdtemp(prefix="dwmp-serve-"))
+        try:
+            served = record(Sink("save", scratch / "recording.rrd"), blueprint, name, fill)
+            return _serve(Path(served.location), sink, scratch, served.stream)
+        except BaseException:
+            shutil.rmtree(scratch, ignore_errors=True)
+            raise
     if sink.mode == "save":
         out = Path(sink.path)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -497,22 +585,22 @@ def record(sink: Sink, blueprint: rrb.Blueprint, name: str, fill: Callable[[rr.R
         finally:
             tmp.unlink(missing_ok=True)  # only left when something failed
         return Recording(rec, str(out))
-    if sink.mode == "serve":
-        for port, flag in ((sink.grpc_port, "--grpc-port"), (sink.web_port, "--web-port")):
-            if not _port_free(port):  # a busy gRPC port only logs errors from a background thread
-                raise UsageError(f"port {port} is in use; pass another {flag}")
-        uri = rec.serve_grpc(grpc_port=sink.grpc_port, default_blueprint=blueprint)
-        try:
-            rr.serve_web_viewer(web_port=sink.web_port, open_browser=False, connect_to=uri)
-        except RuntimeError as e:
-            raise UsageError(f"cannot serve the web viewer on port {sink.web_port} ({e}); pass another --web-port") from None
-        fill(rec)
-        rec.flush()
-        return Recording(rec, f"http://localhost:{sink.web_port}/?url={quote(uri, safe='')}")
-    rr.spawn(port=sink.grpc_port, recording=rec, default_blueprint=blueprint, executable_path=_viewer_executable())
+    with _environ(viewer_env()):  # the spawned viewer inherits it: analytics off
+        rr.spawn(port=sink.grpc_port, recording=rec, default_blueprint=blueprint, executable_path=_viewer_executable())
     fill(rec)
     rec.flush()
     return Recording(rec, f"rerun+http://127.0.0.1:{sink.grpc_port}/proxy")
+
+
+@contextlib.contextmanager
+def _environ(env: dict[str, str]):
+    old = dict(os.environ)
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(old)
 
 
 def inspect_episode(dataset: Path | str, episode: int, sink: Sink, log=None) -> Recording:

@@ -59,6 +59,11 @@ class InspectResult:
     location: str  # .rrd path or viewer address
     recording: rr.RecordingStream  # keep alive while a viewer reads it
     summary: dict
+    sink: rre.Recording | None = None  # where it went; ``close()`` stops a served viewer
+
+    def close(self) -> None:
+        if self.sink is not None:
+            self.sink.close()
 
 
 def check_wire(dataset: Path, checkpoint: Path, ck: dict) -> None:
@@ -91,7 +96,7 @@ def inspect_episode(
     title = f"{dataset} episode {episode}"
     if checkpoint is None:
         rec = rre.inspect_episode(dataset, episode, sink, log=log)
-        return InspectResult(rec.location, rec.stream, {"model": None})
+        return InspectResult(rec.location, rec.stream, {"model": None}, rec)
     from dwmp_models.checkpoint import load_world_model
     from dwmp_models.imagination import check_span, episode_batch, imagine_episode
 
@@ -109,7 +114,7 @@ def inspect_episode(
         rec.log(MODEL_META, rr.TextDocument(model_markdown(summary, im), media_type=rr.MediaType.MARKDOWN), static=True)
 
     rec = rre.record(sink, bp, f"{title} + {ck['model_config']['kind']}", fill)
-    return InspectResult(rec.location, rec.stream, summary)
+    return InspectResult(rec.location, rec.stream, summary, rec)
 
 
 # ---------------------------------------------------------------- logging

@@ -23,6 +23,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from dwmp_data import rerun_episode as rre
+from dwmp_data.errors import UsageError
 from dwmp_data.sampler import read_dataset_episode
 from dwmp_data.spec import JOINT_GROUPS, PRIVILEGED, STATE, wire_signature
 from dwmp_models import inspect as mi
@@ -327,6 +328,26 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _listening_on(port: int) -> set[str]:
+    """The IPv4 addresses a TCP port listens on, from the kernel's own table."""
+    out = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        addr, p = local.split(":")
+        if state == "0A" and int(p, 16) == port:  # 0A: LISTEN
+            out.add(socket.inet_ntoa(bytes.fromhex(addr)[::-1]))
+    return out
+
+
+def test_sink_bind_is_checked_and_public_addresses_are_told_apart():
+    from dwmp_data.rerun_episode import Sink
+
+    assert not Sink("serve").public and Sink("serve", bind="0.0.0.0").public
+    with pytest.raises(UsageError, match="not an address"):
+        Sink("serve", bind="no such host")
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the Linux kernel's socket table")
 def test_serve_prints_the_web_viewer_address(tiny_dataset):
     web, grpc = _free_port(), _free_port()
     cmd = [
@@ -361,9 +382,17 @@ def test_serve_prints_the_web_viewer_address(tiny_dataset):
         assert int(m.group(2)) == web and f"{grpc}" in m.group(1)
         page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
         assert "rerun" in page.lower()
+        # Both the page and the gRPC stream listen on this machine only (issue 14), not on 0.0.0.0.
+        assert _listening_on(web) == {"127.0.0.1"} and _listening_on(grpc) == {"127.0.0.1"}
+        from dwmp_data.rerun_episode import viewer_env
+
+        config = Path(viewer_env()["XDG_CONFIG_HOME"]) / "rerun" / "analytics.json"
+        assert json.loads(config.read_text())["analytics_enabled"] is False  # the viewers dwmp starts: analytics off
         assert proc.poll() is None  # still serving
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=30) == 0
+        time.sleep(0.5)
+        assert not _listening_on(web) and not _listening_on(grpc)  # the server went with it
     finally:
         if proc.poll() is None:
             proc.kill()
