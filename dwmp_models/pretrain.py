@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 from dwmp_data.errors import ExistsError, MissingError, UsageError
+from dwmp_data.locks import DirLock
 from dwmp_data.sampler import FrameStore, WindowFilter, WindowSampler
 from dwmp_data.signals import StopRequest
 from dwmp_data.spec import wire_signature
@@ -81,12 +82,17 @@ def _listify(cfg: PretrainConfig) -> dict:
 def pretrain(dataset: Path | str, out: Path | str, model_cfg: WorldModelConfig, cfg: PretrainConfig, *args, **kwargs) -> dict:
     """Train (or continue) a world model; returns the run summary (also written to summary.json).
 
+    Only one process may train into ``out`` at a time (:class:`~dwmp_data.locks.DirLock`).
     Under torchrun the process group is torn down on the way out, whatever happened: a gloo group
     left to the interpreter's exit can abort a rank ("terminate called without an active exception").
     """
+    # One run per --out: rank 0 holds the directory's lock (a second pretrain is refused, naming this one).
+    lock = DirLock(out, "run").acquire() if int(os.environ.get("RANK", "0")) == 0 else None
     try:
         return _pretrain(dataset, out, model_cfg, cfg, *args, **kwargs)
     finally:
+        if lock is not None:
+            lock.release()
         if int(os.environ.get("WORLD_SIZE", "1")) > 1:
             import torch.distributed as dist
 

@@ -15,6 +15,7 @@ from dwmp_data.errors import DatasetError
 from dwmp_data.features import META_COLUMNS, TEACHER_ACTION_KEY, dataset_columns, dataset_features
 from dwmp_data.lerobot_io.checkpoint import needs_recovery, recover, write_checkpoint
 from dwmp_data.lerobot_io.schema import ROBOT_TYPE, check_schema
+from dwmp_data.locks import DirLock
 from dwmp_data.sim.scenes import SCENE_VERSION
 from dwmp_data.spec import CONTROL_HZ, DEPTH_SHAPE
 
@@ -77,18 +78,25 @@ class EpisodeWriter:
         self.depth_shape, self.mode = depth_shape, mode
         self.stats = WriterStats()
         self.ds, self._dirty = None, False
-        if mode == "create":
-            if self.path.exists():
-                raise DatasetError(f"{self.path} already exists; pass --resume to continue it, or choose another --repo-id")
-            self.teacher_action = bool(teacher_action)
-        elif mode == "resume":
-            self.teacher_action = check_schema(self.path, depth_shape, teacher_action, appending=True)
-            if needs_recovery(self.path):
-                recover(self.path, log)
-        else:
+        if mode not in ("create", "resume"):
             raise ValueError(f"mode must be 'create' or 'resume', got {mode!r}")
-        if not lazy:
-            self.open()
+        # Held until close (or the process's end): before the checks, since crash recovery deletes
+        # the files a live writer would still be writing.
+        self.lock = DirLock(self.path, "dataset").acquire()
+        try:
+            if mode == "create":
+                if self.path.exists():
+                    raise DatasetError(f"{self.path} already exists; pass --resume to continue it, or choose another --repo-id")
+                self.teacher_action = bool(teacher_action)
+            else:
+                self.teacher_action = check_schema(self.path, depth_shape, teacher_action, appending=True)
+                if needs_recovery(self.path):
+                    recover(self.path, log)
+            if not lazy:
+                self.open()
+        except BaseException:
+            self.lock.release()
+            raise
 
     def open(self) -> None:
         if self.ds is not None:
@@ -158,7 +166,10 @@ class EpisodeWriter:
         self.stats.checkpoints += 1
 
     def close(self) -> None:
-        self.open()  # a lazy writer closed before its first episode still leaves a valid, empty dataset
-        self.ds.finalize()
-        write_checkpoint(self.path)
-        shutil.rmtree(self.path / "images", ignore_errors=True)
+        try:
+            self.open()  # a lazy writer closed before its first episode still leaves a valid, empty dataset
+            self.ds.finalize()
+            write_checkpoint(self.path)
+            shutil.rmtree(self.path / "images", ignore_errors=True)
+        finally:
+            self.lock.release()
