@@ -212,7 +212,36 @@ def validate(path: Path, max_problems: int = 50) -> list[str]:
                 bad(f"episode {e}: unknown family/split {m.get('episode.family')!r}/{m.get('episode.split')!r}")
             if m.get("episode.outcome") not in OUTCOMES:
                 bad(f"episode {e}: unknown outcome {m.get('episode.outcome')!r}")
+    _plan_problems(meta_values, bad)
     return problems
+
+
+def _plan_problems(meta: dict[int, dict], bad) -> None:
+    """What ``collect --resume`` would refuse, found without the run's arguments: a plan index or a
+    scene twice (two writers at once, or overlapping collections merged), and episodes that differ
+    in whether contact ended them."""
+    seen_index: dict[int, int] = {}
+    seen_scene: dict[tuple, int] = {}
+    for e in sorted(meta):
+        m = meta[e]
+        i = m.get("episode.plan_index")
+        if i is None or i < 0:
+            continue  # imported or merged from elsewhere: no plan to be consistent with
+        if i in seen_index:
+            bad(f"episode {e}: plan index {i} appears twice (also episode {seen_index[i]}); `--resume` refuses this dataset")
+        seen_index.setdefault(i, e)
+        scene = tuple(m.get(f"episode.{k}") for k in ("family", "split", "seed", "difficulty"))
+        if scene in seen_scene:
+            bad(
+                f"episode {e}: scene {scene[0]}/{scene[1]} seed {scene[2]} difficulty {scene[3]:g} appears twice "
+                f"(also episode {seen_scene[scene]}); `--resume` refuses this dataset"
+            )
+        seen_scene.setdefault(scene, e)
+    flags = {m.get("episode.contact_terminates") for m in meta.values() if m.get("episode.plan_index", -1) >= 0}
+    if len(flags - {None}) > 1:
+        bad(
+            "episodes differ in whether obstacle contact ended them (episode.contact_terminates); `--resume` refuses this dataset"
+        )
 
 
 def _episode_lengths(path: Path, bad) -> dict[int, int] | None:

@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import pytest
 
 from dwmp_data.dataset_check import dataset_info, validate
 
@@ -143,3 +144,25 @@ def test_info_shows_which_body_touched_which_obstacle(tmp_path, g1_assets):
     assert sum(e["steps"] for e in shown["contacts"]) >= shown["contact_steps"] > 1
     r = subprocess.run([*CLI, "info", str(path), "--episode", "9"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no episode 9" in r.stderr
+
+
+def test_validate_catches_what_resume_refuses(tiny_dataset, tmp_path):
+    """Issue 14: an episode written twice (two writers at once) passes stock loading but not resume."""
+    from dwmp_data.collect import CollectPlan, pending_items
+    from dwmp_data.errors import DatasetError
+    from dwmp_data.lerobot_io import EpisodeWriter, episode_table
+    from dwmp_data.sampler import read_dataset_episode
+
+    path, _ = _copy(tiny_dataset, tmp_path)
+    assert validate(path) == []
+    ep = read_dataset_episode(path, 1, cache_dir=tmp_path / "cache")
+    w = EpisodeWriter(path, "local/copy", "resume", log=lambda *_: None)
+    w.write(ep)  # plan item 1 again, as the second of two concurrent --resume runs would
+    w.close()
+    problems = validate(path)
+    assert any("plan index 1 appears twice (also episode 1)" in p for p in problems), problems
+    assert any(f"seed {ep.meta.seed}" in p and "appears twice" in p for p in problems), problems
+    rows = episode_table(path)
+    plan = CollectPlan(("ceil", "narrow"), rows[0]["split"], rows[0]["seed"], rows[0]["difficulty"])
+    with pytest.raises(DatasetError, match="appears twice"):
+        pending_items(plan, len(rows), rows)  # ... and resume refuses exactly this
