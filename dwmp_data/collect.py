@@ -18,13 +18,14 @@ Phase 1 does; every episode records whether they did, and ``--resume`` refuses t
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 import pickle
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 from dwmp_data.episodes import PHASES, EpisodeData, EpisodeMeta, EpisodeRecorder
 from dwmp_data.errors import DatasetError, MissingError, UsageError
@@ -73,8 +74,39 @@ def item_scene(item: PlanItem) -> SceneRecord:
     return make_scene(item.family, item.split, item.seed, item.difficulty)
 
 
+def data_settings(env_cfg: EnvConfig, policy: Policy) -> str:
+    """Every setting that changes what an episode holds, as canonical JSON: the whole env config
+    (depth camera and its noise and latency, terminations, reward, walking policy gains) and the
+    policy's exploration levels. Two runs with the same plan and these settings give the same data,
+    so ``--resume`` refuses a run whose settings differ."""
+    levels = getattr(policy, "levels", None)
+    return json.dumps(
+        {"env": asdict(env_cfg), "exploration": None if levels is None else sorted(int(v) for v in levels)},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+
+
+def _settings_diff(stored: str, wanted: str) -> list[str]:
+    """``key: stored -> wanted`` for each leaf that differs (dotted keys)."""
+
+    def leaves(x, pre=""):
+        if isinstance(x, dict):
+            return {k: v for key, val in x.items() for k, v in leaves(val, f"{pre}{key}.").items()}
+        return {pre.rstrip("."): x}
+
+    a, b = leaves(json.loads(stored)), leaves(json.loads(wanted))
+    return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
 def episode_meta(
-    item: PlanItem, scene: SceneRecord, res: EpisodeResult, policy_id: str, phase: str, contact_terminates: bool
+    item: PlanItem,
+    scene: SceneRecord,
+    res: EpisodeResult,
+    policy_id: str,
+    phase: str,
+    contact_terminates: bool,
+    settings: str = "{}",
 ) -> EpisodeMeta:
     """The metadata of plan item ``item``'s episode (also ``vec_rollout``'s)."""
     return EpisodeMeta(
@@ -93,6 +125,7 @@ def episode_meta(
         episode_return=res.episode_return,
         contact_terminates=contact_terminates,
         contacts=events_to_json(res.contacts),
+        settings=settings,
     )
 
 
@@ -101,7 +134,8 @@ def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> 
     scene = item_scene(item)
     rec = EpisodeRecorder()
     res = run_episode(env, policy, scene, item.seed, on_step=rec)
-    return rec.finish(episode_meta(item, scene, res, policy.policy_id, phase, env.cfg.contact_terminates))
+    meta = episode_meta(item, scene, res, policy.policy_id, phase, env.cfg.contact_terminates, data_settings(env.cfg, policy))
+    return rec.finish(meta)
 
 
 # ------------------------------------------------------------------ worker processes
@@ -191,9 +225,10 @@ def pending_items(
     existing: list[dict],
     policy_id: str | None = None,
     contact_terminates: bool | None = None,
+    settings: str | None = None,
 ) -> list[PlanItem]:
     """Plan items not yet in the dataset; refuses a dataset collected with other arguments
-    (``policy_id``, ``contact_terminates``: None accepts any)."""
+    (``policy_id``, ``contact_terminates``, ``settings`` from :func:`data_settings`: None accepts any)."""
     done = {}
     for row in existing:
         i = row.get("plan_index")
@@ -215,6 +250,13 @@ def pending_items(
             raise DatasetError(
                 f"the dataset {had} (episode {row['episode_index']}), this run has {_flag(contact_terminates)}; "
                 "resume with the original flag, or collect into another --repo-id"
+            )
+        stored = row.get("settings")
+        if settings is not None and stored != settings:
+            diff = "it does not record its settings" if stored is None else "; ".join(_settings_diff(stored, settings))
+            raise DatasetError(
+                f"episode {row['episode_index']} was collected with other settings ({diff}); resume with the "
+                "original --exploration/--depth-noise/--depth-latency options, or collect into another --repo-id"
             )
         if i in done:
             raise DatasetError(f"plan index {i} appears twice in the dataset (episodes {done[i]} and {row['episode_index']})")
@@ -251,10 +293,13 @@ def collect_to_dataset(
     path = Path(path)
     if resume and not path.exists():
         raise MissingError(f"--resume: {path} does not exist (drop --resume to create it)")
-    probe_id = policy_factory().policy_id if resume else None
+    probe = policy_factory() if resume else None
+    probe_id = probe.policy_id if resume else None
     # Checks and crash recovery first; lerobot is opened once the workers are simulating.
     writer = EpisodeWriter(path, repo_id, "resume" if resume else "create", checkpoint_s, log=log, lazy=True)
-    items = pending_items(plan, episodes, episode_table(path) if resume else [], probe_id, env_cfg.contact_terminates)
+    existing = episode_table(path) if resume else []
+    settings = data_settings(env_cfg, probe) if resume else None
+    items = pending_items(plan, episodes, existing, probe_id, env_cfg.contact_terminates, settings)
     skipped = episodes - len(items)
     if on_start is not None:
         on_start(skipped)

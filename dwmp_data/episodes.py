@@ -51,6 +51,10 @@ class EpisodeMeta:
     #: JSON list of :class:`~dwmp_data.sim.contacts.ContactEvent`: which robot body touched which
     #: obstacle, when; None in a dataset written before dwmp recorded them.
     contacts: str | None = "[]"
+    #: JSON of every setting that changes the data (the env config, the exploration levels), what
+    #: ``collect --resume`` compares (:func:`dwmp_data.collect.data_settings`); None in a dataset
+    #: written before dwmp recorded it, "{}" where no simulator made the episode.
+    settings: str | None = "{}"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)

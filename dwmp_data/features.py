@@ -121,11 +121,12 @@ META_COLUMNS: dict[str, tuple[str, str]] = {
     "episode.contact_steps": ("int64", "contact_steps"),
     "episode.contact_terminates": ("bool", "contact_terminates"),
     "episode.contacts": ("string", "contacts"),  # JSON: which robot body touched which obstacle, when
+    "episode.settings": ("string", "settings"),  # JSON: every setting that changes the data (resume compares it)
 }
 #: Metadata columns added after the first datasets were written. A dataset without them still
 #: reads and validates (their values are then unknown, None), but takes no new episodes: resuming it
 #: would mix episodes that record them with episodes that do not.
-LATER_META_COLUMNS: tuple[str, ...] = ("episode.contact_terminates", "episode.contacts")
+LATER_META_COLUMNS: tuple[str, ...] = ("episode.contact_terminates", "episode.contacts", "episode.settings")
 
 
 def dataset_columns(teacher_action: bool = False) -> tuple[Feature, ...]:

@@ -277,3 +277,21 @@ def test_resume_refuses_another_contact_setting(tiny_dataset, tiny_hash):
     assert r.returncode == 2 and "error: the dataset was collected with --contact-terminates" in err, r.stderr[-2000:]
     assert "this run has --no-contact-terminates" in err and "Traceback" not in r.stderr
     assert content_hash(tiny_dataset) == tiny_hash
+
+
+@pytest.mark.parametrize(
+    "extra, key",
+    [
+        (("--depth-latency",), "depth.noise.latency_frames: 0 -> 1"),
+        (("--no-depth-noise",), "depth.noise.enabled: True -> False"),
+        (("--exploration", "0"), "exploration: [0, 1, 2, 3] -> [0]"),
+    ],
+)
+def test_resume_refuses_other_data_settings(extra, key, tiny_dataset, tiny_hash):
+    """Issue 14 item 4: every setting that changes the data is recorded and compared, not only the plan."""
+    root = tiny_dataset.parent.parent
+    r = subprocess.run(collect_cli(root, "--resume", *extra, episodes=6), capture_output=True, text=True, timeout=300)
+    err = " ".join(r.stderr.split())
+    assert r.returncode == 2 and "was collected with other settings" in err and key in err, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+    assert content_hash(tiny_dataset) == tiny_hash

@@ -218,7 +218,8 @@ def test_a_student_dataset_resumes_as_one_and_refuses_unlabelled_episodes(studen
     assert w.teacher_action
     with pytest.raises(DatasetError, match="unlabelled"):
         w.write(unlabelled)
-    w.write(student_episodes[0])
+    m = student_episodes[0].meta  # the next plan item (a plan index and a scene seed not yet written)
+    w.write(dataclasses.replace(student_episodes[0], meta=dataclasses.replace(m, plan_index=99, seed=m.seed + 99)))
     w.close()
     assert validate(path) == [] and dataset_info(path)["episodes"] == 3
     with pytest.raises(DatasetError, match="student dataset with teacher labels"):
