@@ -239,6 +239,13 @@ class WindowSampler:
             if self.filter.accepts(row) and (self.part == "all" or is_val == (self.part == "val")):
                 eps.append(row)
         self.episodes = eps
+        longest = max((row["length"] for row in eps), default=0)
+        if eps and self.seq_len > longest:
+            # Windows past every episode's end would be mostly padding (and memory: B x T frames).
+            raise UsageError(
+                f"seq_len {self.seq_len} is longer than the longest {self.part} episode matching {self.filter} "
+                f"in {self.store.path} ({longest} steps); choose at most {longest}"
+            )
         starts, ends = [], []
         for row in eps:
             last_start = row["to"] - 1 if self.pad else row["to"] - self.seq_len

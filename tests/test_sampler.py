@@ -70,3 +70,13 @@ def test_cache_is_keyed_by_the_data(tiny_dataset, tmp_path):
     f = sorted((copy / "data").glob("*/*.parquet"))[0]
     f.touch()
     assert fingerprint(copy) != before
+
+
+def test_seq_len_is_bounded_by_the_longest_episode(store):
+    """Issue 14: a window longer than every episode is padding only (and B x T frames of memory)."""
+    from dwmp_data.errors import UsageError
+
+    longest = max(r["length"] for r in store.episodes)
+    assert WindowSampler(store, longest, part="all").sample(2)["is_pad"].shape == (2, longest)
+    with pytest.raises(UsageError, match=f"longest all episode .* \\({longest} steps\\); choose at most {longest}"):
+        WindowSampler(store, longest + 1, part="all")
