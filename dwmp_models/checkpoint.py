@@ -11,8 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import pickle
-import zipfile
 from pathlib import Path
 
 import torch
@@ -62,12 +60,15 @@ def read_checkpoint(path: Path | str, fmt: str, what: str, hint: str) -> dict:
     f = checkpoint_file(path)
     if not f.exists():
         raise CheckpointError(f"no checkpoint at {f} ({hint})")
+    if f.is_file() and f.stat().st_size == 0:
+        raise CheckpointError(f"{f} is empty, not a checkpoint (a save that never finished?)")
     try:
         ck = torch.load(f, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError) as e:
-        raise CheckpointError(
-            f"{f} is damaged or not a checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
-        ) from None
+    except IsADirectoryError:
+        raise CheckpointError(f"{f} is a directory, not a checkpoint file") from None
+    except Exception as e:  # whatever torch.load trips over in a truncated or foreign file
+        first = (str(e).strip().splitlines() or [""])[0][:200]
+        raise CheckpointError(f"{f} is damaged or not a checkpoint ({type(e).__name__}{': ' + first if first else ''})") from None
     if not isinstance(ck, dict) or ck.get("format") != fmt:
         found = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
         raise CheckpointError(f"{f} is not a {what} (format {found!r}, expected {fmt!r})")

@@ -295,3 +295,14 @@ def test_ctrl_c_checkpoints_at_a_step_boundary_and_resume_finishes(tiny_dataset,
     r = _cli(*[a if a != 400 else 14 + step for a in args], "--resume")
     assert r.returncode == 0, r.stderr[-2000:]
     assert load_checkpoint(out)["step"] == 14 + step
+
+
+@pytest.mark.parametrize("content", [b"", b"abc", b"PK\x03\x04" + b"\x00" * 26, b"\x80\x02}q\x00."])
+def test_damaged_checkpoint_files_are_one_clear_error(content, tmp_path):
+    """Issue 14: an empty last.pt, a 3-byte file, a torn zip, a bare pickle: CheckpointError, never IndexError/KeyError."""
+    f = tmp_path / "last.pt"
+    f.write_bytes(content)
+    with pytest.raises(CheckpointError, match=r"is empty, not a checkpoint|is damaged or not a checkpoint|is not a dwmp"):
+        load_checkpoint(f)
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path)  # the run directory holding it
