@@ -576,3 +576,24 @@ def test_rerun_reads_the_export(exported):
     assert rows("/tf", "Transform3D:translation") == res.frames  # base pose understood as transforms
     assert rows("/depth", "Image:buffer") == res.messages["/depth"]  # depth understood as images
     assert rows("/joint_states", "foxglove.JointStates:message") == res.frames
+
+
+@pytest.mark.parametrize("size", [8, 30])
+def test_a_log_cut_to_a_few_bytes_is_one_error_with_or_without_allow_partial(size, base_log, tmp_path):
+    """Issue 14: 8 or 30 bytes of a real log (magic, part of a header) ended in an OSError traceback."""
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(base_log[0].read_bytes()[:size])
+    for extra in ((), ("--allow-partial",)):
+        code, text = invoke("import-mcap", cut, *extra, "--root", tmp_path / "ds")
+        assert code == 2 and text.count("error:") == 1 and "Traceback" not in text, text
+        assert not (tmp_path / "ds").exists()
+    assert f"{size} bytes, too short for any complete MCAP" in " ".join(
+        invoke("import-mcap", cut, "--root", tmp_path / "ds")[1].split()
+    )
+
+
+def test_a_directory_is_not_an_mcap_file(tmp_path):
+    d = tmp_path / "log.mcap"
+    d.mkdir()
+    code, text = invoke("import-mcap", d, "--root", tmp_path / "ds")
+    assert code == 2 and "is a directory, not an MCAP file" in " ".join(text.split()), text

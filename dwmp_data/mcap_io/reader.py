@@ -21,7 +21,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Schema
 from mcap.stream_reader import StreamReader
 
-from dwmp_data.errors import DatasetError, MissingError
+from dwmp_data.errors import DatasetError, MissingError, UsageError
 
 #: What the mcap library raises on damaged bytes (short reads, bad lengths, CRCs, codecs).
 READ_ERRORS = (
@@ -58,6 +58,8 @@ class McapSource:
 
     def __init__(self, path: Path | str, allow_partial: bool = False):
         self.path = Path(path)
+        if self.path.is_dir():
+            raise UsageError(f"{self.path} is a directory, not an MCAP file; give the .mcap file inside it")
         if not self.path.is_file():
             raise MissingError(f"{self.path} does not exist")
         self.size = self.path.stat().st_size
@@ -71,10 +73,11 @@ class McapSource:
                 summary = SeekingReader(f, validate_crcs=True).get_summary()
             except InvalidMagic as e:
                 raise DatasetError(f"{self.path} is not an MCAP file ({e})") from None
-            except READ_ERRORS as e:
+            except (*READ_ERRORS, OSError) as e:  # OSError: too short to hold a footer (seek before the start)
+                why = f"{self.size} bytes, too short for any complete MCAP" if isinstance(e, OSError) else _describe(e)
                 if not allow_partial:
                     raise DatasetError(
-                        f"{self.path} is truncated or corrupt: no intact footer/summary ({_describe(e)}); "
+                        f"{self.path} is truncated or corrupt: no intact footer/summary ({why}); "
                         "pass --allow-partial to import the messages before the damage"
                     ) from None
                 return
