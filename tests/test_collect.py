@@ -206,6 +206,9 @@ def test_other_schema_is_refused(tmp_path, g1_assets):
         (("--policy", "oracle"), "unknown policy"),
         (("--policy", "student"), "name the run"),
         (("--repo-id", "no-slash"), "owner/name"),
+        (("--repo-id", "local/with space"), "not one the Hugging Face Hub accepts"),
+        (("--repo-id", "local/a*?;b"), "not one the Hugging Face Hub accepts"),
+        (("--repo-id", "local/new\nline"), "not one the Hugging Face Hub accepts"),
         (("--exploration", "5"), "exploration levels"),
     ],
 )

@@ -25,8 +25,20 @@ ROBOT_TYPE = "unitree_g1_29dof"
 
 
 def dataset_dir(root: Path | str, repo_id: str) -> Path:
+    """ROOT/REPO_ID, for a repo id the Hugging Face Hub would accept (its own validator decides:
+    letters, digits, ``-_.``, no ``--``/``..``, at most 96 characters a part), so that a dataset can
+    always be pushed and never names a directory with spaces, newlines or shell characters."""
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
     if repo_id.count("/") != 1 or any(not p or p in (".", "..") for p in repo_id.split("/")):
         raise DatasetError(f"repo id must look like 'owner/name', got {repo_id!r}")
+    try:
+        validate_repo_id(repo_id)
+    except HFValidationError:
+        raise DatasetError(
+            f"repo id {repo_id!r} is not one the Hugging Face Hub accepts: use letters, digits, '-', '_' or '.' "
+            "in 'owner/name' (no '--' or '..', a part not starting or ending with '-' or '.', at most 96 characters)"
+        ) from None
     return Path(root) / repo_id
 
 
