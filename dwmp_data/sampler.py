@@ -51,12 +51,15 @@ def cache_root() -> Path:
     return Path(env) if env else dwmp_home() / "cache" / "frames"
 
 
-def _decode_depth(col: pa.ChunkedArray, shape: tuple[int, int]) -> np.ndarray:
-    from PIL import Image
+def _decode_depth(col: pa.ChunkedArray, shape: tuple[int, int], where=lambda i: f"row {i}") -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
 
     out = np.empty((len(col), *shape), dtype=np.uint16)
     for i, item in enumerate(col.combine_chunks().field("bytes").to_pylist()):
-        out[i] = np.asarray(Image.open(io.BytesIO(item)))
+        try:
+            out[i] = np.asarray(Image.open(io.BytesIO(item or b"")))
+        except (UnidentifiedImageError, OSError, ValueError, TypeError) as e:
+            raise DatasetError(f"the depth image of {where(i)} cannot be decoded ({type(e).__name__})") from None
     return out
 
 
@@ -69,6 +72,20 @@ def build_cache(path: Path, out: Path, log=None) -> None:
     tmp = out.with_name(out.name + ".building")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    try:
+        _build_into(path, info, keys, n, tmp, log)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a failed build (bad data, full disk, Ctrl-C) leaves nothing
+        raise
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.replace(out)
+
+
+def _build_into(path: Path, info: dict, keys: list[str], n: int, tmp: Path, log) -> None:
+    """:func:`build_cache`'s body. What training would silently learn from (NaN/inf, timestamps off
+    the frame clock) or crash on (an undecodable depth image) is refused here, pointing to validate."""
+    feats, fps = info["features"], float(info["fps"])
+    hint = f"run `dwmp dataset validate {path}` for every problem"
     arrays = {}
     for k in keys:
         shape = tuple(feats[k]["shape"])
@@ -82,18 +99,31 @@ def build_cache(path: Path, out: Path, log=None) -> None:
     for f in data_files(path):
         pf = pq.ParquetFile(f)
         for rg in range(pf.num_row_groups):
-            t = pf.read_row_group(rg, columns=["index", *keys])
+            t = pf.read_row_group(rg, columns=["index", "frame_index", "timestamp", *keys])
             idx = t.column("index").to_numpy()
             if idx.min() < 0 or idx.max() >= n or seen[idx].any():
-                raise DatasetError(f"{f}: frame indices out of range or repeated; run `dwmp dataset validate`")
+                raise DatasetError(f"{f}: frame indices out of range or repeated; {hint}")
+            off = np.abs(t.column("timestamp").to_numpy() - t.column("frame_index").to_numpy() / fps)
+            if (off > 1e-4).any():
+                raise DatasetError(
+                    f"{f.name}: frame {idx[int(off.argmax())]}'s timestamp is off its frame clock by {off.max():.4f} s; {hint}"
+                )
             seen[idx] = True
             for k in keys:
                 col = t.column(k)
-                arrays[k][idx] = (
-                    _decode_depth(col, arrays[k].shape[1:])
-                    if k == DEPTH_KEY
-                    else column_numpy(col).reshape(len(idx), *arrays[k].shape[1:])
-                )
+                if k == DEPTH_KEY:
+                    try:
+                        arrays[k][idx] = _decode_depth(
+                            col, arrays[k].shape[1:], lambda i, idx=idx, name=f.name: f"frame {idx[i]} ({name})"
+                        )
+                    except DatasetError as e:
+                        raise DatasetError(f"{e}; {hint}") from None
+                    continue
+                vals = column_numpy(col).reshape(len(idx), *arrays[k].shape[1:])
+                if vals.dtype.kind == "f" and not np.isfinite(vals).all():
+                    bad = np.flatnonzero(~np.isfinite(vals.reshape(len(idx), -1)).all(1))
+                    raise DatasetError(f"{f.name}: {k} holds NaN/inf in {len(bad)} frame(s), first frame {idx[bad[0]]}; {hint}")
+                arrays[k][idx] = vals
             if log:
                 log(f"  {f.name} row group {rg}: {len(idx)} frames")
     if not seen.all():
@@ -101,8 +131,6 @@ def build_cache(path: Path, out: Path, log=None) -> None:
     for a in arrays.values():
         a.flush()
     (tmp / "episodes.json").write_text(json.dumps(episode_table(path)))
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.replace(out)
 
 
 @dataclass

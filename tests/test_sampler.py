@@ -80,3 +80,53 @@ def test_seq_len_is_bounded_by_the_longest_episode(store):
     assert WindowSampler(store, longest, part="all").sample(2)["is_pad"].shape == (2, longest)
     with pytest.raises(UsageError, match=f"longest all episode .* \\({longest} steps\\); choose at most {longest}"):
         WindowSampler(store, longest + 1, part="all")
+
+
+def _damaged_copy(tiny_dataset, tmp_path, what: str):
+    """A copy of the tiny dataset with one kind of damage that stock loading does not notice."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = tmp_path / "local" / what
+    shutil.copytree(tiny_dataset, path)
+    f = sorted((path / "data").glob("*/*.parquet"))[0]
+    t = pq.read_table(f)
+    if what == "nan":
+        col = t.column("observation.state").combine_chunks()
+        vals = col.flatten().to_numpy().copy()
+        vals[7] = np.nan
+        new = pa.FixedSizeListArray.from_arrays(pa.array(vals), col.type.list_size)
+        t = t.set_column(t.schema.get_field_index("observation.state"), "observation.state", new)
+    elif what == "timestamps":
+        ts = t.column("timestamp").to_numpy().copy()
+        ts[[3, 4]] = ts[[4, 3]]  # two frames swapped in time
+        t = t.set_column(t.schema.get_field_index("timestamp"), "timestamp", pa.array(ts))
+    else:  # an undecodable depth image
+        col = t.column(DEPTH_KEY).combine_chunks()
+        images = col.field("bytes").to_pylist()
+        images[2] = b"not an image"
+        new = pa.StructArray.from_arrays([pa.array(images, pa.binary()), col.field("path")], fields=list(col.type))
+        t = t.set_column(t.schema.get_field_index(DEPTH_KEY), DEPTH_KEY, new)
+    pq.write_table(t, f)
+    return path
+
+
+@pytest.mark.parametrize(
+    "what, message",
+    [
+        ("nan", r"observation.state holds NaN/inf in 1 frame\(s\), first frame 0"),
+        ("timestamps", "timestamp is off its frame clock"),
+        ("depth", "the depth image of frame 2 .* cannot be decoded"),
+    ],
+)
+def test_what_training_would_learn_from_or_crash_on_is_refused(what, message, tiny_dataset, tmp_path):
+    """Issue 14: a NaN poisoned the normaliser (FloatingPointError), a bad image was a PIL traceback,
+    shuffled timestamps trained silently. The cache build refuses each, names it, and leaves nothing."""
+    path = _damaged_copy(tiny_dataset, tmp_path, what)
+    cache = tmp_path / "cache"
+    with pytest.raises(DatasetError, match=message) as e:
+        FrameStore.open(path, cache_dir=cache)
+    assert f"dwmp dataset validate {path}" in str(e.value)
+    assert not list(cache.iterdir())  # no half-built cache (no .building directory)
