@@ -47,11 +47,17 @@ def save_checkpoint(path: Path, payload: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        torch.save(payload, f)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)  # a full disk must not stay full of a half checkpoint; the old one is intact
+        if isinstance(e, OSError):
+            raise CheckpointError(f"cannot write {path} ({e.strerror or e}); the previous checkpoint is kept") from None
+        raise
 
 
 def read_checkpoint(path: Path | str, fmt: str, what: str, hint: str) -> dict:

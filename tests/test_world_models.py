@@ -306,3 +306,25 @@ def test_damaged_checkpoint_files_are_one_clear_error(content, tmp_path):
         load_checkpoint(f)
     with pytest.raises(CheckpointError):
         load_checkpoint(tmp_path)  # the run directory holding it
+
+
+def test_a_failed_save_leaves_no_partial_file_and_keeps_the_old_checkpoint(tmp_path, monkeypatch):
+    """Issue 14 item 6: a save on a full disk left .last.pt.<pid>.tmp behind (keeping the disk full)."""
+    import errno
+
+    import torch
+
+    f = tmp_path / "last.pt"
+    save_checkpoint(f, {"format": "old"})
+    real_save = torch.save
+
+    def full_disk(obj, fh, *a, **k):
+        real_save(obj, fh, *a, **k)  # some bytes reach the file, then the disk is full
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(CheckpointError, match=r"No space left on device.*previous checkpoint is kept"):
+        save_checkpoint(f, {"format": "new"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+    monkeypatch.undo()
+    assert torch.load(f, weights_only=True) == {"format": "old"}
