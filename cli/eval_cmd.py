@@ -11,6 +11,7 @@ from rich.table import Table
 
 from cli.common import console, friendly, out, write_json_atomic
 from cli.options import EVAL_ROLLOUT, RolloutOptions, with_configs
+from dwmp_data.locks import writable_file
 from dwmp_data.rollout import contact_summary, evaluate, summarise
 
 #: Contact rows shown per family (the rest are in --json).
@@ -74,6 +75,8 @@ def eval_command(
         TextColumn("ETA"),
         TimeRemainingColumn(),
     )
+    if json_out:
+        writable_file(json_out, "the results JSON")  # before the episodes are simulated
     done = {"n": 0, "ok": 0, "clean": 0}
     with Progress(*columns, console=console, transient=False) as bar:
         task = bar.add_task(f"eval {r.policy} {r.split}", total=total, sr="-", clean="-")

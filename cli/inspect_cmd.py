@@ -9,6 +9,7 @@ import typer
 
 from cli.common import console, friendly, out
 from dwmp_data.errors import UsageError
+from dwmp_data.locks import writable_file
 
 app = typer.Typer(help="Look at episodes and world models in the Rerun viewer.", no_args_is_help=True)
 
@@ -65,6 +66,8 @@ def episode_command(
     mode = "spawn" if spawn else "serve" if serve else "save"
     if mode == "save" and save is None:
         save = Path("out/inspect") / f"{dataset.name}_episode{episode}.rrd"
+    if mode == "save":
+        writable_file(save, "the recording")  # before reading the dataset and running the model
     sink = Sink(mode, save, web_port=web_port, grpc_port=grpc_port, bind=bind)
     if mode == "serve" and sink.public:
         console.print(f"[yellow]warning:[/] serving on {bind}: anyone who can reach this machine can read the recording")

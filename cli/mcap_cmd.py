@@ -10,6 +10,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from cli.common import console, friendly, out
 from dwmp_data.errors import ExistsError, UsageError
 from dwmp_data.lerobot_io import check_schema, dataset_dir
+from dwmp_data.locks import writable_file
 from dwmp_data.mcap_io.foxglove_export import export_episode, read_dataset_episode
 from dwmp_data.mcap_io.ros2_import import ImportOptions, import_logs
 from dwmp_data.mcap_io.topic_map import dump_map, load_map
@@ -112,7 +113,8 @@ def export_mcap_command(
     force: bool = typer.Option(False, "--force", help="Overwrite --out if it already exists."),
 ) -> None:
     """Export one dataset episode as MCAP for Foxglove or Rerun: joint states, base pose, depth, scene, reward."""
-    if out_file.exists() and not force:  # before reading the dataset: fail fast
+    writable_file(out_file, "the MCAP export")  # before reading the dataset: fail fast
+    if out_file.exists() and not force:
         raise ExistsError(f"{out_file} already exists; pass --force to overwrite it")
     check_schema(dataset)
     ep = read_dataset_episode(dataset, episode, log=console.print)

@@ -127,9 +127,13 @@ def eval_wm_command(
     checkpoint's own training episodes (on the evaluated dataset's train part, with a note, when the
     training dataset is not at its recorded path).
     """
+    from dwmp_data.locks import writable_file
     from dwmp_data.sampler import FrameStore
     from dwmp_models.checkpoint import load_world_model
     from dwmp_models.evaluate import HORIZONS, evaluate
+
+    if json_out:
+        writable_file(json_out, "the metrics JSON")  # before minutes of evaluation
     from dwmp_models.prop_baselines import fit_for_checkpoint
 
     model, norm, ck = load_world_model(checkpoint)

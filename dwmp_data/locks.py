@@ -14,6 +14,7 @@ from __future__ import annotations
 import fcntl
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,6 +23,37 @@ from dwmp_data.errors import DwmpError
 
 class LockedError(DwmpError, BlockingIOError):
     """Another live process is writing the same dataset or run directory."""
+
+
+class UnwritableError(DwmpError, PermissionError):
+    """An output place that cannot take files: read-only, full, or a file where a directory must be."""
+
+
+def writable_dir(path: Path | str, what: str) -> Path:
+    """``path`` as a directory that takes files (made if missing), or one UnwritableError saying why not."""
+    path = Path(path)
+    for p in (path, *path.parents):  # a file anywhere on the way is the usual mistake (--root FILE)
+        if p.exists() and not p.is_dir():
+            raise UnwritableError(f"cannot write {what}: {p} is a file, not a directory")
+        if p.exists():
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        raise UnwritableError(f"cannot write {what} in {path} ({e.strerror or e})") from None
+    return path
+
+
+def writable_file(path: Path | str, what: str) -> Path:
+    """An output file's place checked before the work that fills it: not a directory, its directory
+    writable (:func:`writable_dir`)."""
+    path = Path(path)
+    if path.is_dir():
+        raise UnwritableError(f"{path} is a directory; give a file name for {what}")
+    writable_dir(path.parent, what)
+    return path
 
 
 def lock_path(target: Path | str) -> Path:
@@ -40,8 +72,12 @@ class DirLock:
     def acquire(self) -> DirLock:
         if self._fd is not None:
             return self
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        # The first thing a writer writes: an unusable output place is refused here, before any work.
+        writable_dir(self.path.parent, f"the {self.what} {self.target}")
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise UnwritableError(f"cannot write beside {self.target} ({e.strerror or e})") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
