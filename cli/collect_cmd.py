@@ -78,11 +78,12 @@ def collect_command(
             log=console.print,
             on_start=started,
         )
-    held = res.skipped + res.written
     if res.interrupted:
-        console.print(f"[yellow]interrupted[/]: {held} episodes are in {path}; continue with the same command plus --resume")
+        console.print(f"[yellow]interrupted[/]: {res.total} episodes are in {path}; continue with the same command plus --resume")
         raise typer.Exit(130)
-    msg = f"{path}: {held} episodes ({res.written} new, {res.frames} frames)"
+    msg = f"{path}: {res.total} episodes ({res.written} new, {res.frames} frames)"
+    if res.total > episodes:
+        msg += f"; --episodes {episodes} asks for plan items the dataset already holds: pass more to add episodes"
     if stats["n"]:
         n = stats["n"]
         ends = "episodes end at the first obstacle contact" if env_cfg.contact_terminates else "contact does not end an episode"

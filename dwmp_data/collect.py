@@ -165,6 +165,22 @@ def _take(path: str) -> EpisodeData:
     return ep
 
 
+def _start_pool(ctx, workers: int, initargs: tuple):
+    """The worker pool, its processes started with SIGINT ignored: a terminal Ctrl-C reaches the whole
+    process group, and a worker still importing (before ``_worker_init``) would print a traceback. An
+    ignored signal stays ignored across the spawn's exec; the parent handles Ctrl-C and stops the pool."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return ctx.Pool(workers, initializer=_worker_init, initargs=initargs)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        return ctx.Pool(workers, initializer=_worker_init, initargs=initargs)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def run_plan(
     items: list[PlanItem], policy_factory: Callable[[], Policy], env_cfg: EnvConfig, workers: int, phase: str = "teacher"
 ) -> Iterator[EpisodeData]:
@@ -181,7 +197,7 @@ def run_plan(
         return (simulate(item, env, policy, phase) for item in items)
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked ONNX / torch thread state
     handoff = tempfile.mkdtemp(prefix="dwmp-collect-")
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(policy_factory, env_cfg, phase, handoff))
+    pool = _start_pool(ctx, workers, (policy_factory, env_cfg, phase, handoff))
     results = pool.imap(_worker_run, items, chunksize=1)
 
     def drain() -> Iterator[EpisodeData]:
@@ -208,6 +224,7 @@ class CollectResult:
     frames: int
     interrupted: bool
     sim_write_s: float  # seconds the writer spent writing
+    total: int = 0  # episodes in the dataset now (more than --episodes when it already held more)
 
 
 def _plan_key(row_or_item) -> tuple:
@@ -320,4 +337,4 @@ def collect_to_dataset(
             simulated.close()
             writer.close()
     interrupted = stop.requested and written < len(items)
-    return CollectResult(written, skipped, frames, interrupted, writer.stats.write_s)
+    return CollectResult(written, skipped, frames, interrupted, writer.stats.write_s, len(existing) + written)

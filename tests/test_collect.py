@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -298,3 +299,32 @@ def test_resume_refuses_other_data_settings(extra, key, tiny_dataset, tiny_hash)
     assert r.returncode == 2 and "was collected with other settings" in err and key in err, r.stderr[-2000:]
     assert "Traceback" not in r.stderr
     assert content_hash(tiny_dataset) == tiny_hash
+
+
+def test_resume_with_fewer_episodes_reports_what_the_dataset_holds(tiny_dataset, tiny_hash):
+    """Issue 14: `--resume --episodes 2` on a 4-episode dataset said "2 episodes (0 new)"."""
+    root = tiny_dataset.parent.parent
+    r = subprocess.run(collect_cli(root, "--resume", episodes=2), capture_output=True, text=True, timeout=300)
+    out = " ".join((r.stdout + r.stderr).split())
+    assert r.returncode == 0 and f"{TINY['episodes']} episodes (0 new, 0 frames)" in out and "already holds" in out, out
+    assert content_hash(tiny_dataset) == tiny_hash
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads the Linux process table")
+def test_ctrl_c_while_the_workers_start_prints_no_traceback(tmp_path):
+    """Issue 14: a terminal Ctrl-C reaches the whole process group, workers still importing included."""
+    proc = subprocess.Popen(
+        collect_cli(tmp_path, "--workers", "2", episodes=6),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(children.read_text().split()) < 3:  # 2 workers + resource tracker
+        time.sleep(0.05)
+    time.sleep(0.3)  # the workers are importing numpy / mujoco / onnxruntime now
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode in (0, 130) and "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
