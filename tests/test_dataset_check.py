@@ -166,3 +166,25 @@ def test_validate_catches_what_resume_refuses(tiny_dataset, tmp_path):
     plan = CollectPlan(("ceil", "narrow"), rows[0]["split"], rows[0]["seed"], rows[0]["difficulty"])
     with pytest.raises(DatasetError, match="appears twice"):
         pending_items(plan, len(rows), rows)  # ... and resume refuses exactly this
+
+
+def test_info_on_a_killed_dataset_names_the_file_and_the_way_back(tiny_dataset, tmp_path):
+    """Issue 14: `dataset info` said "Parquet magic bytes not found", no file, no hint that --resume recovers it."""
+    path, f = _copy(tiny_dataset, tmp_path)
+    f.write_bytes(f.read_bytes()[:-100])  # the writer died mid-write: the file differs from the checkpoint
+    r = subprocess.run([*CLI, "info", str(path)], capture_output=True, text=True, timeout=120)
+    err = " ".join(r.stderr.split())
+    assert r.returncode == 2 and "Traceback" not in r.stderr and err.count("error:") == 1, r.stderr
+    assert f.name in err and "unreadable parquet" in err and "--resume" in err and "last checkpoint" in err, err
+
+
+def test_validate_of_another_schema_speaks_as_validate_not_as_collect(tiny_dataset, tmp_path):
+    import json
+
+    path, _ = _copy(tiny_dataset, tmp_path)
+    info = json.loads((path / "meta" / "info.json").read_text())
+    del info["features"]["observation.privileged"]
+    (path / "meta" / "info.json").write_text(json.dumps(info))
+    (problem,) = validate(path)
+    assert "observation.privileged: have missing" in problem and "dwmp cannot read it" in problem
+    assert "--repo-id" not in problem  # collect's advice, not validate's

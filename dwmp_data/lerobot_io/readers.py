@@ -31,6 +31,26 @@ def column_numpy(col) -> np.ndarray:
     return arr.to_numpy(zero_copy_only=False)
 
 
+def writer_hint(path: Path) -> str:
+    """What to do about a damaged dataset: wait for its live writer, or roll a killed one back."""
+    from dwmp_data.lerobot_io.checkpoint import needs_recovery
+    from dwmp_data.locks import DirLock, LockedError
+
+    try:
+        with DirLock(path):
+            pass
+    except LockedError as e:
+        return str(e)
+    except OSError:
+        pass
+    if needs_recovery(path):
+        return (
+            "its writer stopped mid-write (killed?): the writing command with --resume (e.g. `dwmp collect ... --resume`) "
+            "rolls it back to its last checkpoint"
+        )
+    return "run `dwmp dataset validate` for every problem"
+
+
 def episode_table(path: Path) -> list[dict]:
     """One dict per episode: ``episode_index``, ``length``, ``from``/``to`` global frame index, and
     the ``episode.*`` metadata (from its first frame). Reads only these columns."""
@@ -38,9 +58,12 @@ def episode_table(path: Path) -> list[dict]:
     if read_info(path).get("total_episodes", 0) == 0:
         return []  # a freshly created (or rolled-back) dataset has no data files yet
     for f in data_files(path):
-        pf = pq.ParquetFile(f)
-        meta_cols = [c for c in META_COLUMNS if c in pf.schema_arrow.names]
-        t = pf.read(columns=["episode_index", "index", *meta_cols])
+        try:
+            pf = pq.ParquetFile(f)
+            meta_cols = [c for c in META_COLUMNS if c in pf.schema_arrow.names]
+            t = pf.read(columns=["episode_index", "index", *meta_cols])
+        except (OSError, ValueError) as e:  # pyarrow.ArrowInvalid is a ValueError
+            raise DatasetError(f"{f}: unreadable parquet ({str(e).splitlines()[0][:160]}); {writer_hint(path)}") from None
         ep = t.column("episode_index").to_numpy()
         idx = t.column("index").to_numpy()
         starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])

@@ -96,10 +96,12 @@ def check_schema(
         )
     if diffs:
         detail = "; ".join(f"{k}: have {have.get(k, 'missing')}, want {want.get(k, 'missing')}" for k in diffs[:3])
-        raise DatasetError(
-            f"{path} has a different schema ({len(diffs)} feature(s) differ: {detail}). "
+        todo = (
             "Use another --root/--repo-id; nothing was changed."
+            if appending
+            else "It was not written by this version of dwmp, or was edited; dwmp cannot read it."
         )
+        raise DatasetError(f"{path} has a different schema ({len(diffs)} feature(s) differ: {detail}). {todo}")
     return own
 
 
