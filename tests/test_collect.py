@@ -249,7 +249,7 @@ def test_collect_ends_an_episode_at_the_first_contact_unless_told_not_to(tmp_pat
 
     def fake_collect(plan, episodes, factory, env_cfg, *a, **kw):
         configs.append(env_cfg)
-        return types.SimpleNamespace(skipped=0, written=0, frames=0, interrupted=False)
+        return types.SimpleNamespace(skipped=0, written=0, frames=0, interrupted=False, total=0)
 
     monkeypatch.setattr("cli.collect_cmd.collect_to_dataset", fake_collect)
     for extra in ([], ["--no-contact-terminates"]):
