@@ -62,5 +62,10 @@ def test_a_kill_at_any_step_of_the_checkpoint_recovers_to_one_consistent_state(s
     ds = _lerobot()("local/ds", root=path, video_backend="pyav")  # stock lerobot loads every frame
     assert ds.num_episodes == held + 1 and len(ds) == sum(len(e) for e in episodes[:held] + [episodes[2]])
     assert [r["plan_index"] for r in episode_table(path)] == [e.meta.plan_index for e in [*episodes[:held], episodes[2]]]
+    # Finished: no dwmp files left in it (item 7), and it still resumes (a fresh checkpoint first).
+    assert not (path / ckmod.CHECKPOINT_FILE).exists() and not (path / ckmod.SNAPSHOT_DIR).exists()
+    w = EpisodeWriter(path, "local/ds", "resume", log=lambda *_: None)
     record = json.loads((path / ckmod.CHECKPOINT_FILE).read_text())
-    assert sorted(p.name for p in (path / ckmod.SNAPSHOT_DIR).iterdir()) == [record["snapshot"]]  # no stale snapshot
+    assert sorted(p.name for p in (path / ckmod.SNAPSHOT_DIR).iterdir()) == [record["snapshot"]]  # one snapshot
+    w.close()
+    assert validate(path) == []

@@ -170,8 +170,11 @@ def test_validate_catches_what_resume_refuses(tiny_dataset, tmp_path):
 
 def test_info_on_a_killed_dataset_names_the_file_and_the_way_back(tiny_dataset, tmp_path):
     """Issue 14: `dataset info` said "Parquet magic bytes not found", no file, no hint that --resume recovers it."""
+    from dwmp_data.lerobot_io import write_checkpoint
+
     path, f = _copy(tiny_dataset, tmp_path)
-    f.write_bytes(f.read_bytes()[:-100])  # the writer died mid-write: the file differs from the checkpoint
+    write_checkpoint(path)  # as a writer does before appending ...
+    f.write_bytes(f.read_bytes()[:-100])  # ... then it died mid-write: the file differs from the checkpoint
     r = subprocess.run([*CLI, "info", str(path)], capture_output=True, text=True, timeout=120)
     err = " ".join(r.stderr.split())
     assert r.returncode == 2 and "Traceback" not in r.stderr and err.count("error:") == 1, r.stderr

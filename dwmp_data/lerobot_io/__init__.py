@@ -23,7 +23,14 @@ themselves are in :mod:`dwmp_data.features`), :mod:`.patches` (lerobot fast path
 
 from dwmp_data.errors import DatasetError
 from dwmp_data.features import DEPTH_KEY, EPISODE_KEYS, META_COLUMNS, dataset_features
-from dwmp_data.lerobot_io.checkpoint import CHECKPOINT_FILE, SNAPSHOT_DIR, needs_recovery, recover, write_checkpoint
+from dwmp_data.lerobot_io.checkpoint import (
+    CHECKPOINT_FILE,
+    SNAPSHOT_DIR,
+    clear_checkpoint,
+    needs_recovery,
+    recover,
+    write_checkpoint,
+)
 from dwmp_data.lerobot_io.patches import _TiffTemplate, batched_image_embedding, lerobot_fast_paths  # noqa: F401
 from dwmp_data.lerobot_io.readers import column_numpy, data_files, episode_meta_of, episode_table
 from dwmp_data.lerobot_io.schema import ROBOT_TYPE, check_features, check_schema, dataset_dir, depth_shape_of, read_info
@@ -42,6 +49,7 @@ __all__ = [
     "batched_image_embedding",
     "check_features",
     "check_schema",
+    "clear_checkpoint",
     "column_numpy",
     "data_files",
     "dataset_dir",

@@ -74,6 +74,14 @@ def write_checkpoint(path: Path) -> None:
     _drop_other_snapshots(path, name)
 
 
+def clear_checkpoint(path: Path) -> None:
+    """Remove the record and its snapshots from a finalized dataset: files stock tools do not expect
+    (and would drop anyway). A writer that resumes the dataset records a fresh checkpoint first."""
+    shutil.rmtree(path / SNAPSHOT_DIR, ignore_errors=True)
+    (path / CHECKPOINT_FILE).unlink(missing_ok=True)
+    (path / (CHECKPOINT_FILE + ".part")).unlink(missing_ok=True)
+
+
 def _snapshot_of(path: Path, record: dict) -> Path:
     """The snapshot directory a record names (datasets from before versioned snapshots: the root)."""
     name = record.get("snapshot")

@@ -13,7 +13,7 @@ import numpy as np
 from dwmp_data.episodes import PHASES, EpisodeData
 from dwmp_data.errors import DatasetError
 from dwmp_data.features import META_COLUMNS, TEACHER_ACTION_KEY, dataset_columns, dataset_features
-from dwmp_data.lerobot_io.checkpoint import needs_recovery, recover, write_checkpoint
+from dwmp_data.lerobot_io.checkpoint import CHECKPOINT_FILE, clear_checkpoint, needs_recovery, recover, write_checkpoint
 from dwmp_data.lerobot_io.schema import ROBOT_TYPE, check_schema
 from dwmp_data.locks import DirLock
 from dwmp_data.sim.scenes import SCENE_VERSION
@@ -116,6 +116,8 @@ class EpisodeWriter:
             )
             ds.finalize()  # an empty but valid dataset: the first checkpoint
             write_checkpoint(self.path)
+        elif not (self.path / CHECKPOINT_FILE).exists():
+            write_checkpoint(self.path)  # a finished dataset (its checkpoint cleared at close): record it before appending
         self.ds = LeRobotDataset.resume(self.repo_id, root=self.path, video_backend="pyav")
         self._dirty = False
         self._last_ck = time.monotonic()
@@ -169,7 +171,7 @@ class EpisodeWriter:
         try:
             self.open()  # a lazy writer closed before its first episode still leaves a valid, empty dataset
             self.ds.finalize()
-            write_checkpoint(self.path)
             shutil.rmtree(self.path / "images", ignore_errors=True)
+            clear_checkpoint(self.path)  # finished: only what stock lerobot writes stays
         finally:
             self.lock.release()
