@@ -69,3 +69,31 @@ def test_a_kill_at_any_step_of_the_checkpoint_recovers_to_one_consistent_state(s
     assert sorted(p.name for p in (path / ckmod.SNAPSHOT_DIR).iterdir()) == [record["snapshot"]]  # one snapshot
     w.close()
     assert validate(path) == []
+
+
+def test_a_full_disk_mid_episode_leaves_no_images_and_resumes(episodes, tmp_path, monkeypatch):
+    """Issue 14 item 6: collect on a full disk left images/ behind (keeping the disk full)."""
+    import errno
+
+    path = tmp_path / "local" / "ds"
+    w = EpisodeWriter(path, "local/ds", checkpoint_s=1e9, log=lambda *_: None)
+    w.write(episodes[0])
+    w.checkpoint()
+
+    def full(*_a, **_k):
+        (path / "images" / "observation.images.depth").mkdir(parents=True, exist_ok=True)
+        (path / "images" / "observation.images.depth" / "frame.png").write_bytes(b"x" * 1000)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(w.ds, "save_episode", full)
+    with pytest.raises(OSError, match="No space left"):
+        w.write(episodes[1])
+    monkeypatch.setattr(w.ds, "finalize", full)
+    with pytest.raises(OSError, match="No space left"):
+        w.close()
+    assert not (path / "images").exists() and not w.lock.held
+    monkeypatch.undo()
+    w = EpisodeWriter(path, "local/ds", "resume", log=lambda *_: None)
+    assert w.total_episodes == 1
+    w.close()
+    assert validate(path) == []

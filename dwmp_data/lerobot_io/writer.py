@@ -171,7 +171,9 @@ class EpisodeWriter:
         try:
             self.open()  # a lazy writer closed before its first episode still leaves a valid, empty dataset
             self.ds.finalize()
-            shutil.rmtree(self.path / "images", ignore_errors=True)
             clear_checkpoint(self.path)  # finished: only what stock lerobot writes stays
         finally:
+            # Even when finalizing failed (a full disk): the frames' images are scratch, and --resume
+            # rolls the rest back to the last checkpoint.
+            shutil.rmtree(self.path / "images", ignore_errors=True)
             self.lock.release()
