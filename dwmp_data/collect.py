@@ -24,8 +24,10 @@ import os
 import pickle
 import shutil
 import tempfile
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 from dwmp_data.episodes import PHASES, EpisodeData, EpisodeMeta, EpisodeRecorder
 from dwmp_data.errors import DatasetError, MissingError, UsageError
@@ -181,13 +183,27 @@ def _start_pool(ctx, workers: int, initargs: tuple):
         signal.signal(signal.SIGINT, previous)
 
 
+#: Episodes simulated ahead of the writer beyond one per worker: enough that a worker never waits
+#: while the writer stores an episode (the writer takes the head, the next is queued at once), few
+#: enough that a Ctrl-C or a kill loses at most this many simulated-but-unwritten episodes.
+AHEAD = 2
+
+
 def run_plan(
-    items: list[PlanItem], policy_factory: Callable[[], Policy], env_cfg: EnvConfig, workers: int, phase: str = "teacher"
+    items: list[PlanItem],
+    policy_factory: Callable[[], Policy],
+    env_cfg: EnvConfig,
+    workers: int,
+    phase: str = "teacher",
+    handoff: Path | str | None = None,
 ) -> Iterator[EpisodeData]:
     """Recorded episodes in plan order. ``workers=0`` simulates inline (no processes).
 
     The workers start at once, not at the first ``next()``: they simulate while the caller opens
-    its dataset (importing lerobot alone takes ~3 s). Closing the iterator stops them."""
+    its dataset (importing lerobot alone takes ~3 s). At most ``workers + AHEAD`` episodes are in
+    flight (simulating or waiting for the caller), each handed over as a file in ``handoff`` (a
+    fresh temporary directory if None; removed when the iterator closes). Closing the iterator
+    stops the workers."""
     if phase not in PHASES:
         raise UsageError(f"unknown phase {phase!r}; choose from {PHASES}")
     if workers < 0:
@@ -196,14 +212,30 @@ def run_plan(
         env, policy = G1ObstacleEnv(env_cfg), policy_factory()
         return (simulate(item, env, policy, phase) for item in items)
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked ONNX / torch thread state
-    handoff = tempfile.mkdtemp(prefix="dwmp-collect-")
+    if handoff is None:
+        handoff = tempfile.mkdtemp(prefix="dwmp-collect-")
+    else:
+        shutil.rmtree(handoff, ignore_errors=True)  # a killed run's leftovers (its lock is gone)
+        Path(handoff).mkdir(parents=True)
+    handoff = str(handoff)
     pool = _start_pool(ctx, workers, (policy_factory, env_cfg, phase, handoff))
-    results = pool.imap(_worker_run, items, chunksize=1)
+    todo = iter(items)
 
     def drain() -> Iterator[EpisodeData]:
+        pending: deque = deque()
+
+        def submit() -> None:
+            item = next(todo, None)
+            if item is not None:
+                pending.append(pool.apply_async(_worker_run, (item,)))
+
         try:
+            for _ in range(workers + AHEAD):
+                submit()
             yield None  # primed below, so that close() (or garbage collection) always stops the pool
-            for path in results:
+            while pending:
+                path = pending.popleft().get()
+                submit()  # before handing this one over: the freed worker starts the next at once
                 yield _take(path)
             pool.close()
         finally:
@@ -300,7 +332,6 @@ def collect_to_dataset(
 
     Ctrl-C or SIGTERM stop cleanly: every finished episode is finalized and ``--resume`` continues.
     """
-    from pathlib import Path
 
     from dwmp_data.lerobot_io import EpisodeWriter, episode_table
     from dwmp_data.signals import StopRequest
@@ -321,7 +352,11 @@ def collect_to_dataset(
     if on_start is not None:
         on_start(skipped)
     written = frames = 0
-    simulated = run_plan(items, policy_factory, env_cfg, workers, phase)
+    # The hand-off lives beside the dataset (under its lock), not in the system temp directory: a
+    # killed run's episodes in flight are removed by the next run, never leaked.
+    handoff = path.with_name(f".{path.name}.handoff")
+    shutil.rmtree(handoff, ignore_errors=True)
+    simulated = run_plan(items, policy_factory, env_cfg, workers, phase, handoff=handoff)
     with StopRequest(on_request=lambda: log("stopping after the episode being simulated; it will be kept")) as stop:
         try:
             writer.open()

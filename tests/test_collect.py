@@ -328,3 +328,34 @@ def test_ctrl_c_while_the_workers_start_prints_no_traceback(tmp_path):
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode in (0, 130) and "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
+
+
+def test_collection_runs_at_most_a_few_episodes_ahead_of_its_writer(tmp_path, g1_assets):
+    """Issue 14 item 5: workers simulated the whole plan while the writer was on episode 2, the
+    episodes waiting as ~4 MB files in the system temp directory."""
+    import dataclasses
+
+    from cli.policies import policy_factory
+    from dwmp_data.collect import AHEAD, run_plan
+
+    cfg = dataclasses.replace(collect_env(), max_time_s=1.0)  # 50-step episodes: the plan is quick to finish
+    items = CollectPlan(("ceil",), "seen", 0).items(0, 12)
+    handoff = tmp_path / ".ds.handoff"
+    it = run_plan(items, policy_factory("teacher", "0"), cfg, 1, handoff=handoff)
+    first = next(it)
+    time.sleep(8)  # unbounded, the one worker would have finished all 12 by now (~0.1 s each)
+    waiting = list(handoff.glob("*.pkl"))
+    assert 1 <= len(waiting) <= 1 + AHEAD, waiting
+    rest = list(it)
+    assert [e.meta.plan_index for e in [first, *rest]] == list(range(12))  # in plan order, nothing lost
+    assert not handoff.exists()  # removed when the iterator ends
+
+
+def test_a_killed_runs_handoff_is_removed_by_the_next_run(tiny_dataset, tiny_hash):
+    root = tiny_dataset.parent.parent
+    stale = tiny_dataset.with_name(f".{tiny_dataset.name}.handoff")
+    stale.mkdir()
+    (stale / "3.pkl").write_bytes(b"x" * 4096)  # what a SIGKILL left behind
+    r = subprocess.run(collect_cli(root, "--resume", "--workers", "1"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert not stale.exists() and content_hash(tiny_dataset) == tiny_hash
