@@ -10,7 +10,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from cli.common import console, friendly
 from cli.options import COLLECT_ROLLOUT, RolloutOptions, with_configs
-from dwmp_data.collect import CollectPlan, collect_to_dataset
+from dwmp_data.collect import CollectPlan, collect_to_dataset, parse_shard, shard_range
 from dwmp_data.lerobot_io import dataset_dir
 from dwmp_data.rollout import is_clean_success
 
@@ -25,6 +25,11 @@ def collect_command(
     workers: int = typer.Option(1, min=0, help="Simulation worker processes (0: simulate in the writer's process)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted collection to --episodes, same arguments."),
     checkpoint_s: float = typer.Option(10.0, min=0.0, help="Seconds between durable checkpoints (0: after every episode)."),
+    shard: str = typer.Option(
+        None,
+        help="K/N: collect only the K-th (0..N-1) contiguous share of the --episodes plan items, a complete "
+        "dataset of its own, e.g. one per SLURM array task; join them with `dwmp dataset merge`.",
+    ),
 ) -> None:
     """Collect episodes in simulation and write them as a LeRobot v3 dataset.
 
@@ -36,6 +41,7 @@ def collect_command(
     checkpoint (at most --checkpoint-s of work is lost).
     """
     plan = CollectPlan(rollout.families, rollout.split, rollout.seed, rollout.difficulty)
+    share = parse_shard(shard)
     factory, env_cfg = rollout.policy_factory(), rollout.env_config()
     path = dataset_dir(root, repo_id)
     columns = (
@@ -50,7 +56,7 @@ def collect_command(
     )
     stats = {"n": 0, "ok": 0, "clean": 0, "frames": 0, "t0": time.perf_counter()}
     with Progress(*columns, console=console) as bar:
-        task = bar.add_task(f"collect {repo_id}", total=episodes, fps="-", sr="-", clean="-")
+        task = bar.add_task(f"collect {repo_id}", total=len(shard_range(episodes, share)), fps="-", sr="-", clean="-")
 
         def tick(ep):
             stats["n"] += 1
@@ -77,12 +83,13 @@ def collect_command(
             on_episode=tick,
             log=console.print,
             on_start=started,
+            shard=share,
         )
     if res.interrupted:
         console.print(f"[yellow]interrupted[/]: {res.total} episodes are in {path}; continue with the same command plus --resume")
         raise typer.Exit(130)
     msg = f"{path}: {res.total} episodes ({res.written} new, {res.frames} frames)"
-    if res.total > episodes:
+    if res.total > len(shard_range(episodes, share)):
         msg += f"; --episodes {episodes} asks for plan items the dataset already holds: pass more to add episodes"
     if stats["n"]:
         n = stats["n"]

@@ -1,4 +1,4 @@
-"""``dwmp dataset info|validate``: look at a dataset, check it against the wire format."""
+"""``dwmp dataset info|validate|merge``: look at a dataset, check it against the wire format, join shards."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from rich.table import Table
 
 from cli.common import console, friendly, out
 from dwmp_data.dataset_check import content_hash, dataset_info, episode_info, validate
+from dwmp_data.errors import DatasetError
 
 app = typer.Typer(help="Inspect and check LeRobot datasets written by dwmp.", no_args_is_help=True)
 
@@ -119,3 +120,20 @@ def validate_command(path: Path = typer.Argument(..., help="Dataset directory (R
             console.print(f"  - {p}", highlight=False)
         raise typer.Exit(1)
     out.print(f"{path}: valid")
+
+
+@app.command("merge")
+@friendly
+def merge_command(
+    shards: list[Path] = typer.Argument(..., help="Shard datasets written by `dwmp collect --shard K/N`, in any order."),
+    out_dir: Path = typer.Option(..., "--out", help="The merged dataset's directory (ROOT/REPO_ID); must not exist."),
+) -> None:
+    """Join the shards of one collection into one dataset (lerobot's own aggregation), in plan order:
+    it holds the same data, with the same `dataset info --hash`, as the unsharded run."""
+    from dwmp_data.lerobot_io.merge import merge_shards
+
+    n = merge_shards(out_dir, shards, log=console.print)
+    problems = validate(out_dir)
+    if problems:
+        raise DatasetError(f"the merged dataset {out_dir} is not valid: {problems[0]}")
+    out.print(f"{out_dir}: {n} episodes from {len(shards)} shards; content hash {content_hash(out_dir)}")

@@ -72,6 +72,28 @@ class CollectPlan:
         return [self.item(i) for i in range(start, stop)]
 
 
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """``"K/N"`` (K in 0..N-1) -> (K, N); None for no sharding."""
+    if text is None:
+        return None
+    try:
+        k, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise UsageError(f"--shard must look like K/N (e.g. 0/3), got {text!r}") from None
+    if n < 1 or not 0 <= k < n:
+        raise UsageError(f"--shard {text}: K must lie in 0..N-1 and N be at least 1")
+    return k, n
+
+
+def shard_range(episodes: int, shard: tuple[int, int] | None) -> range:
+    """The plan items shard K of N holds: the K-th of N contiguous blocks of 0..episodes-1, so that
+    merging the shards in order gives the unsharded plan order (and its content hash)."""
+    if shard is None:
+        return range(episodes)
+    k, n = shard
+    return range(k * episodes // n, (k + 1) * episodes // n)
+
+
 def item_scene(item: PlanItem) -> SceneRecord:
     return make_scene(item.family, item.split, item.seed, item.difficulty)
 
@@ -277,7 +299,9 @@ def pending_items(
     settings: str | None = None,
 ) -> list[PlanItem]:
     """Plan items not yet in the dataset; refuses a dataset collected with other arguments
-    (``policy_id``, ``contact_terminates``, ``settings`` from :func:`data_settings`: None accepts any)."""
+    (``policy_id``, ``contact_terminates``, ``settings`` from :func:`data_settings`: None accepts any).
+    ``episodes`` may be a range of plan indices (a shard's share) rather than a count."""
+    wanted = episodes if isinstance(episodes, range) else range(episodes)
     done = {}
     for row in existing:
         i = row.get("plan_index")
@@ -309,8 +333,13 @@ def pending_items(
             )
         if i in done:
             raise DatasetError(f"plan index {i} appears twice in the dataset (episodes {done[i]} and {row['episode_index']})")
+        if isinstance(episodes, range) and i not in wanted:
+            raise DatasetError(
+                f"episode {row['episode_index']} is plan item {i}, outside this shard's items "
+                f"{wanted.start}..{wanted.stop - 1}; resume with the original --shard and --episodes"
+            )
         done[i] = row["episode_index"]
-    return [plan.item(i) for i in range(episodes) if i not in done]
+    return [plan.item(i) for i in wanted if i not in done]
 
 
 def collect_to_dataset(
@@ -327,8 +356,10 @@ def collect_to_dataset(
     on_episode=None,
     on_start=None,
     log=print,
+    shard: tuple[int, int] | None = None,
 ) -> CollectResult:
-    """Collect ``episodes`` plan items into the LeRobot dataset at ``path``.
+    """Collect ``episodes`` plan items into the LeRobot dataset at ``path`` (with ``shard`` (K, N):
+    only the K-th contiguous share of them, a complete dataset of its own; see ``dwmp dataset merge``).
 
     Ctrl-C or SIGTERM stop cleanly: every finished episode is finalized and ``--resume`` continues.
     """
@@ -347,8 +378,11 @@ def collect_to_dataset(
     writer = EpisodeWriter(path, repo_id, "resume" if resume else "create", checkpoint_s, log=log, lazy=True)
     existing = episode_table(path) if resume else []
     settings = data_settings(env_cfg, probe) if resume else None
-    items = pending_items(plan, episodes, existing, probe_id, env_cfg.contact_terminates, settings)
-    skipped = episodes - len(items)
+    share = shard_range(episodes, shard)
+    if not share:
+        raise UsageError(f"shard {shard[0]}/{shard[1]} of {episodes} episodes holds none; use fewer shards or more --episodes")
+    items = pending_items(plan, share if shard else episodes, existing, probe_id, env_cfg.contact_terminates, settings)
+    skipped = len(share) - len(items)
     if on_start is not None:
         on_start(skipped)
     written = frames = 0

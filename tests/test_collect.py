@@ -359,3 +359,29 @@ def test_a_killed_runs_handoff_is_removed_by_the_next_run(tiny_dataset, tiny_has
     r = subprocess.run(collect_cli(root, "--resume", "--workers", "1"), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert not stale.exists() and content_hash(tiny_dataset) == tiny_hash
+
+
+def test_three_shards_merge_into_the_unsharded_dataset(tiny_hash, tmp_path):
+    """Issue 14: `collect --shard K/N` writes complete datasets; `dataset merge` joins them (lerobot's
+    aggregation) into one with the unsharded run's content hash."""
+    shards = []
+    for k in range(3):
+        root = tmp_path / f"s{k}"
+        r = subprocess.run(collect_cli(root, "--shard", f"{k}/3"), capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        shards.append(root / "local" / "tiny")
+    assert [len(episode_table(s)) for s in shards] == [1, 1, 2]  # 4 plan items in 3 contiguous blocks
+    out = tmp_path / "merged" / "local" / "tiny"
+    r = subprocess.run([*CLI, "dataset", "merge", *map(str, shards[::-1]), "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert validate(out) == [] and content_hash(out) == tiny_hash
+    # Not one plan's shares: two copies of one shard overlap; a missing middle leaves a gap.
+    import shutil
+
+    copy = tmp_path / "copy" / "local" / "tiny"
+    shutil.copytree(shards[0], copy)
+    for bad, why in (([shards[0], copy], "overlap"), ([shards[0], shards[2]], "leave a gap"), ([shards[0]] * 2, "given twice")):
+        r = subprocess.run(
+            [*CLI, "dataset", "merge", *map(str, bad), "--out", str(tmp_path / "x" / "y")], capture_output=True, text=True
+        )
+        assert r.returncode == 2 and why in " ".join(r.stderr.split()) and "Traceback" not in r.stderr, r.stderr[-2000:]
