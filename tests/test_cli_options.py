@@ -165,7 +165,7 @@ def test_collect_and_eval_share_the_rollout_options(tmp_path, monkeypatch):
 
     def fake_collect(plan, episodes, factory, env_cfg, workers, path, repo_id, **kw):
         seen.update(plan=plan, factory=factory, env_cfg=env_cfg)
-        return types.SimpleNamespace(skipped=0, written=0, frames=0, interrupted=False)
+        return types.SimpleNamespace(skipped=0, written=0, frames=0, interrupted=False, total=0)
 
     monkeypatch.setattr("cli.collect_cmd.collect_to_dataset", fake_collect)
     args = [
