@@ -205,10 +205,13 @@ def _start_pool(ctx, workers: int, initargs: tuple):
         signal.signal(signal.SIGINT, previous)
 
 
-#: Episodes simulated ahead of the writer beyond one per worker: enough that a worker never waits
-#: while the writer stores an episode (the writer takes the head, the next is queued at once), few
-#: enough that a Ctrl-C or a kill loses at most this many simulated-but-unwritten episodes.
-AHEAD = 2
+#: Episodes simulated ahead of the writer beyond one per worker. Measured (benchmarks/RESULTS.md):
+#: once the writer runs, 2 are enough (a worker never waits while an episode is stored: the writer
+#: takes the head and the next is queued at once); but the writer starts ~3 s late (importing
+#: lerobot, creating the dataset), and a bound of 2 stalls the workers there, which is what cost a
+#: short one-worker run 0.84 -> 0.55x of sim-only before. 8 covers that start (~0.35 s of simulation
+#: an episode) and keeps the hand-off at ~30 MB: what a Ctrl-C or a kill can lose, at most.
+AHEAD = 8
 
 
 def run_plan(

@@ -339,15 +339,15 @@ def test_collection_runs_at_most_a_few_episodes_ahead_of_its_writer(tmp_path, g1
     from dwmp_data.collect import AHEAD, run_plan
 
     cfg = dataclasses.replace(collect_env(), max_time_s=1.0)  # 50-step episodes: the plan is quick to finish
-    items = CollectPlan(("ceil",), "seen", 0).items(0, 12)
+    items = CollectPlan(("ceil",), "seen", 0).items(0, 16)
     handoff = tmp_path / ".ds.handoff"
     it = run_plan(items, policy_factory("teacher", "0"), cfg, 1, handoff=handoff)
     first = next(it)
-    time.sleep(8)  # unbounded, the one worker would have finished all 12 by now (~0.1 s each)
+    time.sleep(8)  # unbounded, the one worker would have finished all 16 by now (~0.1 s each)
     waiting = list(handoff.glob("*.pkl"))
     assert 1 <= len(waiting) <= 1 + AHEAD, waiting
     rest = list(it)
-    assert [e.meta.plan_index for e in [first, *rest]] == list(range(12))  # in plan order, nothing lost
+    assert [e.meta.plan_index for e in [first, *rest]] == list(range(16))  # in plan order, nothing lost
     assert not handoff.exists()  # removed when the iterator ends
 
 
