@@ -9,6 +9,7 @@ import json
 import pytest
 
 from dwmp_data.dataset_check import validate
+from dwmp_data.errors import DatasetError
 from dwmp_data.lerobot_io import EpisodeWriter, _lerobot, episode_table
 from dwmp_data.lerobot_io import checkpoint as ckmod
 from dwmp_data.sampler import read_dataset_episodes
@@ -86,8 +87,8 @@ def test_a_full_disk_mid_episode_leaves_no_images_and_resumes(episodes, tmp_path
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(w.ds, "save_episode", full)
-    with pytest.raises(OSError, match="No space left"):
-        w.write(episodes[1])
+    with pytest.raises(DatasetError, match=r"No space left on device.*run the same command with --resume"):
+        w.write(episodes[1])  # one line for the user, not an OSError traceback
     monkeypatch.setattr(w.ds, "finalize", full)
     with pytest.raises(OSError, match="No space left"):
         w.close()

@@ -145,10 +145,16 @@ class EpisodeWriter:
             meta_values[name] = v if dtype == "string" else np.array([v], dtype=dtype)
         task = f"{m.family}: reach the target"
         columns = {f.key: f.frames(ep) for f in dataset_columns(self.teacher_action)}
-        with _fast_paths():
-            for t in range(len(ep)):
-                self.ds.add_frame({**{k: v[t] for k, v in columns.items()}, "task": task, **meta_values})
-            self.ds.save_episode()
+        try:
+            with _fast_paths():
+                for t in range(len(ep)):
+                    self.ds.add_frame({**{k: v[t] for k, v in columns.items()}, "task": task, **meta_values})
+                self.ds.save_episode()
+        except OSError as e:  # a full or vanished disk: the user's to fix, and nothing checkpointed is lost
+            raise DatasetError(
+                f"cannot write episode {m.plan_index} to {self.path} ({e.strerror or e}); the episodes up to its last "
+                "checkpoint are kept: free the space and run the same command with --resume"
+            ) from None
         self._dirty = True
         self.stats.episodes += 1
         self.stats.frames += len(ep)
