@@ -34,15 +34,16 @@ def column_numpy(col) -> np.ndarray:
 def writer_hint(path: Path) -> str:
     """What to do about a damaged dataset: wait for its live writer, or roll a killed one back."""
     from dwmp_data.lerobot_io.checkpoint import needs_recovery
-    from dwmp_data.locks import DirLock, LockedError
+    from dwmp_data.locks import DirLock, LockedError, lock_path
 
-    try:
-        with DirLock(path):
+    if lock_path(path).exists():  # a reader creates no lock file: without one, nobody writes it
+        try:
+            with DirLock(path):
+                pass
+        except LockedError as e:
+            return str(e)
+        except OSError:
             pass
-    except LockedError as e:
-        return str(e)
-    except OSError:
-        pass
     if needs_recovery(path):
         return (
             "its writer stopped mid-write (killed?): the writing command with --resume (e.g. `dwmp collect ... --resume`) "
@@ -63,7 +64,8 @@ def episode_table(path: Path) -> list[dict]:
             meta_cols = [c for c in META_COLUMNS if c in pf.schema_arrow.names]
             t = pf.read(columns=["episode_index", "index", *meta_cols])
         except (OSError, ValueError) as e:  # pyarrow.ArrowInvalid is a ValueError
-            raise DatasetError(f"{f}: unreadable parquet ({str(e).splitlines()[0][:160]}); {writer_hint(path)}") from None
+            first = (str(e).splitlines() or [type(e).__name__])[0][:160]
+            raise DatasetError(f"{f}: unreadable parquet ({first}); {writer_hint(path)}") from None
         ep = t.column("episode_index").to_numpy()
         idx = t.column("index").to_numpy()
         starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
