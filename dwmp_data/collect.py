@@ -124,15 +124,10 @@ def _settings_diff(stored: str, wanted: str) -> list[str]:
 
 
 def episode_meta(
-    item: PlanItem,
-    scene: SceneRecord,
-    res: EpisodeResult,
-    policy_id: str,
-    phase: str,
-    contact_terminates: bool,
-    settings: str = "{}",
+    item: PlanItem, scene: SceneRecord, res: EpisodeResult, policy: Policy, phase: str, env_cfg: EnvConfig
 ) -> EpisodeMeta:
-    """The metadata of plan item ``item``'s episode (also ``vec_rollout``'s)."""
+    """The metadata of plan item ``item``'s episode (also ``vec_rollout``'s), with the settings it
+    was simulated under (:func:`data_settings`)."""
     return EpisodeMeta(
         plan_index=item.index,
         family=item.family,
@@ -142,14 +137,14 @@ def episode_meta(
         scene=scene.to_json(),
         outcome=res.outcome,
         length=res.steps,
-        policy_id=policy_id,
+        policy_id=policy.policy_id,
         phase=phase,
         exploration=-1 if res.exploration is None else int(res.exploration),
         contact_steps=res.contact_steps,
         episode_return=res.episode_return,
-        contact_terminates=contact_terminates,
+        contact_terminates=env_cfg.contact_terminates,
         contacts=events_to_json(res.contacts),
-        settings=settings,
+        settings=data_settings(env_cfg, policy),
     )
 
 
@@ -158,8 +153,7 @@ def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> 
     scene = item_scene(item)
     rec = EpisodeRecorder()
     res = run_episode(env, policy, scene, item.seed, on_step=rec)
-    meta = episode_meta(item, scene, res, policy.policy_id, phase, env.cfg.contact_terminates, data_settings(env.cfg, policy))
-    return rec.finish(meta)
+    return rec.finish(episode_meta(item, scene, res, policy, phase, env.cfg))
 
 
 # ------------------------------------------------------------------ worker processes
@@ -205,12 +199,10 @@ def _start_pool(ctx, workers: int, initargs: tuple):
         signal.signal(signal.SIGINT, previous)
 
 
-#: Episodes simulated ahead of the writer beyond one per worker. Measured (benchmarks/RESULTS.md):
-#: once the writer runs, 2 are enough (a worker never waits while an episode is stored: the writer
-#: takes the head and the next is queued at once); but the writer starts ~3 s late (importing
-#: lerobot, creating the dataset), and a bound of 2 stalls the workers there, which is what cost a
-#: short one-worker run 0.84 -> 0.55x of sim-only before. 8 covers that start (~0.35 s of simulation
-#: an episode) and keeps the hand-off at ~30 MB: what a Ctrl-C or a kill can lose, at most.
+#: Episodes simulated ahead of the writer beyond one per worker: at most this many simulated but
+#: unwritten episodes (~4 MB each) wait in the hand-off, and are what a Ctrl-C or a kill can lose.
+#: Measured cold, one worker (benchmarks/collect_ahead.py, RESULTS.md): 8 is as fast as no bound,
+#: 2 a few percent slower; the writer's ~3 s start (lerobot's import) is what short runs pay.
 AHEAD = 8
 
 

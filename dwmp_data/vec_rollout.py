@@ -25,7 +25,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from dwmp_data.collect import PlanItem, data_settings, episode_meta, item_scene
+from dwmp_data.collect import PlanItem, episode_meta, item_scene
 from dwmp_data.episodes import PHASES, EpisodeData, EpisodeRecorder
 from dwmp_data.errors import UsageError
 from dwmp_data.rollout import EpisodeResult
@@ -163,10 +163,7 @@ def run_episodes(
             level,
             sims[slot].contact_events(),
         )
-        meta = episode_meta(
-            ep.item, ep.scene, res, policy.policy_id, phase, env_cfg.contact_terminates, data_settings(env_cfg, policy)
-        )
-        data = ep.rec.finish(meta)
+        data = ep.rec.finish(episode_meta(ep.item, ep.scene, res, policy, phase, env_cfg))
         finished[ep.position] = data
         if on_episode is not None:
             on_episode(data)
