@@ -39,3 +39,24 @@ def write_json_atomic(path: Path, data) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
     tmp.replace(path)
+
+
+def contacts_table(
+    contacts: dict[str, list[dict]], episodes: dict[str, int], caption: str, limit: int | None = None, more: str = ""
+):
+    """Which robot bodies touched which obstacles, per family (rows of
+    :func:`dwmp_data.sim.contacts.contact_breakdown`, ``episodes`` per family), at most ``limit``
+    rows a family (the rest pointed to ``more``); None when nothing was touched."""
+    from rich.table import Table
+
+    if not any(contacts.values()):
+        return None
+    t = Table(title="obstacle contacts", caption=caption)
+    for col in ("family", "obstacle", "robot body", "episodes", "steps"):
+        t.add_column(col, justify="right" if col in ("episodes", "steps") else "left")
+    for fam, rows in contacts.items():
+        for r in rows[:limit]:
+            t.add_row(fam, r["obstacle"], r["body"], f"{r['episodes']}/{episodes[fam]}", str(r["steps"]))
+        if limit is not None and len(rows) > limit:
+            t.add_row(fam, f"... {len(rows) - limit} more ({more})", "", "", "")
+    return t

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from cli.common import console, friendly, out
+from cli.common import console, contacts_table, friendly, out
 from dwmp_data.dataset_check import content_hash, dataset_info, episode_info, validate
 from dwmp_data.errors import DatasetError
 
@@ -61,16 +61,12 @@ def info_command(
         rates = (f"{v[r]:.2f}" for r in ("clean_success_rate", "success_rate", "contact_rate"))
         fam.add_row(k, str(v["episodes"]), str(v["frames"]), *rates)
     out.print(fam)
-    if any(info["contacts"].values()):
-        ct = Table(
-            title="obstacle contacts",
-            caption="episodes: how many touched it; steps: in contact, summed; --episode N lists one episode's",
-        )
-        for c in ("family", "obstacle", "robot body", "episodes", "steps"):
-            ct.add_column(c, justify="right" if c in ("episodes", "steps") else "left")
-        for k, rows in sorted(info["contacts"].items()):
-            for r in rows:
-                ct.add_row(k, r["obstacle"], r["body"], f"{r['episodes']}/{info['families'][k]['episodes']}", str(r["steps"]))
+    ct = contacts_table(
+        dict(sorted(info["contacts"].items())),
+        {k: v["episodes"] for k, v in info["families"].items()},
+        "episodes: how many touched it; steps: in contact, summed; --episode N lists one episode's",
+    )
+    if ct is not None:
         out.print(ct)
     ft = Table(title="features")
     for c in ("feature", "dtype", "shape"):

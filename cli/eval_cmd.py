@@ -9,7 +9,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from cli.common import console, friendly, out, write_json_atomic
+from cli.common import console, contacts_table, friendly, out, write_json_atomic
 from cli.options import EVAL_ROLLOUT, RolloutOptions, with_configs
 from dwmp_data.locks import writable_file
 from dwmp_data.rollout import contact_summary, evaluate, summarise
@@ -33,21 +33,6 @@ def results_table(summary: dict, title: str) -> Table:
             *(f"{s[k]:.2f}" for k in ("clean_success", "success", "contact", "fall", "timeout")),
             f"{s['mean_steps']:.0f}",
         )
-    return t
-
-
-def contacts_table(contacts: dict[str, list[dict]], summary: dict) -> Table | None:
-    """Which robot bodies touched which obstacles, per family; None when nothing was touched."""
-    if not any(contacts.values()):
-        return None
-    t = Table(title="obstacle contacts", caption="episodes: how many touched it; steps: control steps in contact, summed")
-    for col in ("family", "obstacle", "robot body", "episodes", "steps"):
-        t.add_column(col, justify="right" if col in ("episodes", "steps") else "left")
-    for fam, rows in contacts.items():
-        for r in rows[:CONTACT_ROWS]:
-            t.add_row(fam, r["obstacle"], r["body"], f"{r['episodes']}/{summary[fam]['episodes']}", str(r["steps"]))
-        if len(rows) > CONTACT_ROWS:
-            t.add_row(fam, f"... {len(rows) - CONTACT_ROWS} more (--json)", "", "", "")
     return t
 
 
@@ -90,7 +75,13 @@ def eval_command(
         results = evaluate(pol, list(r.families), r.split, episodes, r.seed, r.difficulty, env_cfg, progress=tick)
     summary, contacts = summarise(results), contact_summary(results)
     out.print(results_table(summary, f"{r.policy} on {r.split} scenes (difficulty {r.difficulty}, seed {r.seed})"))
-    table = contacts_table(contacts, summary)
+    table = contacts_table(
+        contacts,
+        {f: s["episodes"] for f, s in summary.items()},
+        "episodes: how many touched it; steps: control steps in contact, summed",
+        limit=CONTACT_ROWS,
+        more="--json",
+    )
     if table is not None:
         out.print(table)
     if json_out:

@@ -70,7 +70,8 @@ def test_eval_tables_put_clean_success_first_and_name_what_touched():
     """Clean success differs from success with contacts allowed here, so the columns cannot be confused."""
     from rich.console import Console
 
-    from cli.eval_cmd import contacts_table, results_table
+    from cli.common import contacts_table
+    from cli.eval_cmd import results_table
     from dwmp_data.rollout import EpisodeResult, contact_summary, summarise
     from dwmp_data.sim.contacts import ContactEvent
 
@@ -79,14 +80,15 @@ def test_eval_tables_put_clean_success_first_and_name_what_touched():
     results = [clean, EpisodeResult("bar", "seen", 1, "success", 210, 4, 0.5, None, (foot,))] + [clean] * 2
     summary = summarise(results)
     console = Console(record=True, width=200)
-    console.print(results_table(summary, "t"), contacts_table(contact_summary(results), summary))
+    per_family = {f: v["episodes"] for f, v in summary.items()}
+    console.print(results_table(summary, "t"), contacts_table(contact_summary(results), per_family, "c"))
     text = console.export_text()
     row = next(line for line in text.splitlines() if line.startswith("│ bar") and "0.75" in line)
     cells = [c.strip() for c in row.strip("│").split("│")]
     assert cells[:6] == ["bar", "4", "0.75", "1.00", "0.25", "0.00"]  # clean, with contacts allowed, contact, fall
     touched = next(line for line in text.splitlines() if "left_ankle_roll_link" in line)
     assert [c.strip() for c in touched.strip("│").split("│")] == ["bar", "bar", "left_ankle_roll_link", "1/4", "4"]
-    assert contacts_table(contact_summary([clean]), summarise([clean])) is None
+    assert contacts_table(contact_summary([clean]), {"bar": 1}, "c") is None
 
 
 def test_scene_prints_a_record():
