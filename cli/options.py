@@ -20,6 +20,7 @@ from dataclasses import MISSING, Field, dataclass, field, fields
 from typing import Any, Optional
 
 import typer
+from rich.markup import escape
 
 from cli.policies import policy_factory
 from dwmp_data.assets import POLICIES
@@ -107,7 +108,8 @@ class Group:
         return self.defaults.get(f.name, f.default)
 
     def help(self, f: Field) -> str:
-        return self.helps.get(f.name, f.metadata.get("help"))
+        """Literal text: typer renders help as rich markup, where ``[z_prop, z_vis]`` would vanish as a tag."""
+        return escape(self.helps.get(f.name, f.metadata.get("help")))
 
     def parameter(self, f: Field) -> inspect.Parameter:
         tp = typing.get_type_hints(self.cls)[f.name]

@@ -63,6 +63,7 @@ class _Running:
     scene: SceneRecord
     obs: Observation
     rec: EpisodeRecorder
+    mix: np.random.Generator
     total: float = 0.0
     label: np.ndarray | None = None  # the teacher's label of ``obs``
     info: StepInfo | None = None  # of the last step
@@ -108,6 +109,7 @@ def run_episodes(
     phase: str = "student",
     on_episode: Callable[[EpisodeData], None] | None = None,
     stop: Callable[[], bool] | None = None,
+    beta: float = 0.0,
 ) -> list[EpisodeData]:
     """Simulate ``items`` on ``envs`` lockstep env slots; the episodes in the order of ``items``.
 
@@ -116,9 +118,15 @@ def run_episodes(
     ends (in the order they end). ``stop`` is polled after every control step (e.g.
     ``lambda: req.requested`` of the caller's :class:`dwmp_data.signals.StopRequest`): once true,
     the episodes in progress are dropped and the finished ones returned, in item order.
+
+    ``beta`` (DAgger's mixture, Ross et al. 2011): each step executes the teacher's label instead of
+    the policy's action with this probability, drawn from the episode's own seed; the recorded
+    ``action`` is what was executed. It keeps an early student's states near the teacher's.
     """
     if phase not in PHASES:
         raise UsageError(f"unknown phase {phase!r}; choose from {PHASES}")
+    if not 0.0 <= beta <= 1.0 or (beta > 0 and labeler is None):
+        raise UsageError(f"beta must be in [0, 1] and needs a labeler, got beta={beta}")
     if envs < 1 or threads < 1:
         raise UsageError(f"envs and threads must be >= 1, got envs={envs}, threads={threads}")
     n_slots = min(envs, len(items))
@@ -134,7 +142,8 @@ def run_episodes(
         obs = sims[slot].reset(scene, seed=item.seed)
         if labelers is not None:
             labelers[slot].reset(scene, item.seed)
-        return _Running(item, position, scene, obs, EpisodeRecorder(labelled=labelers is not None))
+        mix = np.random.default_rng([item.seed, 15485863])
+        return _Running(item, position, scene, obs, EpisodeRecorder(labelled=labelers is not None), mix)
 
     def label(slot: int) -> None:
         """Pool side: the slot's teacher labels the observation the policy is acting on."""
@@ -143,6 +152,8 @@ def run_episodes(
     def step(slot: int, action: np.ndarray) -> None:
         """Pool side of one control step of a slot: step, record."""
         ep = running[slot]
+        if beta > 0 and ep.mix.random() < beta:
+            action = ep.label
         nxt, reward, terminated, truncated, info = sims[slot].step(action, None)
         ep.total += reward
         ep.rec(ep.obs, action, reward, info, ep.label)

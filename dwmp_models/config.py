@@ -279,8 +279,22 @@ class FinetuneConfig:
     envs: int = setting(16, "Environments stepping in lockstep (one batched network call per control step).", min=1)
     threads: int = setting(2, "Threads stepping the environments (mj_step releases the GIL).", min=1)
     warmup: bool = setting(True, "Start from the pretrained world model (--no-warmup: random weights, Fig. 4's ablation).")
+    beta: float = setting(
+        0.0,
+        "DAgger mixture at iteration 1: the probability that a rollout step executes the teacher's label instead of "
+        "the student's action (Ross et al. 2011); it decays by --beta-decay per iteration, evaluation never mixes.",
+        min=0.0,
+        max=1.0,
+    )
+    beta_decay: float = setting(0.9, "Factor on --beta per iteration (beta_i = beta * beta_decay^(i-1)).", min=0.0, max=1.0)
     wm_steps: int = setting(20, "World-model (encoder) updates on D_student per iteration (line 5).", min=0)
     policy_steps: int = setting(500, "Policy updates per iteration (line 6).", min=1)
+    bc_warmup_steps: int = setting(
+        0,
+        "Behaviour-cloning updates on D_teacher alone before the first rollout (line 1: pi_theta starts as an "
+        "imitation of the teacher rather than at random, so the first DAgger states are near the teacher's).",
+        min=0,
+    )
     policy_windows: int = setting(
         512, "Windows encoded once per iteration for the policy updates (a world model's features change only in line 5).", min=1
     )

@@ -1,6 +1,6 @@
 """Phase 2 of the paper: Algorithm 1, student policy training with world-model finetuning.
 
-    1  initialise pi_theta, D_student <- {}                          init()
+    1  initialise pi_theta, D_student <- {}                          init(), warm_start()
     2  for iteration = 1 .. N:
     3      roll out pi_theta in the environment                        rollout()
     4      store the transitions in D_student (+ the LeRobot dataset)  store()
@@ -8,9 +8,16 @@
     6      update pi_theta with L_student on D_student and D_teacher   update_policy()
        (every --eval-every iterations: evaluate on every family, seen and unseen; keep the best)
 
+Line 1 initialises pi_theta by ``bc_warmup_steps`` of behaviour cloning on D_teacher alone. Pure
+behaviour cloning is not enough here (measured: a student fitting the teacher's actions to -8 to -10
+nats falls after 70-100 steps, whether or not a_{t-1} is in its input and whether or not the
+exploring teacher episodes are left out): the DAgger iterations that follow are what make it walk,
+and the warm start makes their first states the teacher's rather than a random policy's.
+
 Line 3 runs ``envs`` environments in lockstep with one batched forward pass of the encoders and
 the policy per control step (:mod:`dwmp_data.vec_rollout`); the executed action is the policy's
-mean. Every student step is labelled by the privileged teacher for that state (DAgger): the
+mean (or, with ``beta`` > 0, DAgger's mixture: on that share of steps the teacher's label). Every
+student step is labelled by the privileged teacher for that state (DAgger): the
 teacher shadows the executed history (``PrivilegedTeacher.label``), and the student carries the
 env's own gait clock.
 
@@ -122,13 +129,15 @@ def rollout(
     cfg: FinetuneConfig,
     walking_policy: str,
     labels: bool = True,
+    beta: float = 0.0,
 ) -> list[EpisodeData]:
-    """The student in ``min(envs, len(items))`` lockstep environments, labelled by the teacher (DAgger)."""
+    """The student in ``min(envs, len(items))`` lockstep environments, labelled by the teacher (DAgger);
+    ``beta``: the share of steps where the label is executed instead."""
     envs = min(cfg.envs, len(items))
     policy = StudentBatchPolicy(student, norm, envs, cfg.device)
     labeler = functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking_policy)) if labels else None
     with torch_threads(1):
-        return run_episodes(policy, items, env_cfg, envs, cfg.threads, labeler=labeler, phase="student")
+        return run_episodes(policy, items, env_cfg, envs, cfg.threads, labeler=labeler, phase="student", beta=beta)
 
 
 # ---------------------------------------------------------------- line 4
@@ -195,11 +204,20 @@ def draw(teacher: WindowSampler, buffer: ReplayBuffer, norm: Normalizer, n: int,
 
 
 def update_policy(
-    student: Student, teacher: WindowSampler, buffer: ReplayBuffer, norm: Normalizer, opt, params, cfg: FinetuneConfig, device
+    student: Student,
+    teacher: WindowSampler,
+    buffer: ReplayBuffer,
+    norm: Normalizer,
+    opt,
+    params,
+    cfg: FinetuneConfig,
+    device,
+    steps: int | None = None,
 ) -> dict:
-    """``policy_steps`` Adam steps on L_student. A world model's features only change when its encoders
-    do (line 5), so a pool of ``policy_windows`` windows is encoded once and the steps draw minibatches
-    from it; the raw representation, trained by this loss, encodes every minibatch anew."""
+    """``steps`` (default ``policy_steps``) Adam steps on L_student. A world model's features only change
+    when its encoders do (line 5), so a pool of ``policy_windows`` windows is encoded once and the steps
+    draw minibatches from it; the raw representation, trained by this loss, encodes every minibatch anew."""
+    steps = cfg.policy_steps if steps is None else steps
     acc: dict[str, float] = {}
     pool = None
     if not student.representation.trained_by_policy_loss:
@@ -211,7 +229,7 @@ def update_policy(
                 for lst, v in zip(entry, (x, labels, loss_mask(b, cfg.burn_in))):
                     lst.append(v)
         pool = {k: (torch.cat(x), torch.cat(a), torch.cat(m), share) for k, (x, a, m, share) in pool.items()}
-    for _ in range(cfg.policy_steps):
+    for _ in range(steps):
         if pool is None:
             parts = [
                 (k, student.features(b), a, loss_mask(b, cfg.burn_in), sh)
@@ -229,8 +247,21 @@ def update_policy(
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         for k, v in terms.items():
-            acc[k] = acc.get(k, 0.0) + float(v.detach()) / cfg.policy_steps
+            acc[k] = acc.get(k, 0.0) + float(v.detach()) / steps
     return acc
+
+
+def warm_start(student, teacher: WindowSampler, norm: Normalizer, opt, params, cfg: FinetuneConfig, device) -> dict:
+    """Line 1: ``bc_warmup_steps`` of behaviour cloning on D_teacher alone, a fresh pool of windows every
+    ``policy_steps``; the mean of the last chunk's terms, prefixed ``warmup_``."""
+    empty = ReplayBuffer(1, cfg.seq_len)
+    terms: dict[str, float] = {}
+    left = cfg.bc_warmup_steps
+    while left > 0:
+        n = min(left, cfg.policy_steps)
+        terms = update_policy(student, teacher, empty, norm, opt, params, cfg, device, steps=n)
+        left -= n
+    return {f"warmup_{k}": v for k, v in terms.items()}
 
 
 # ---------------------------------------------------------------- evaluation
@@ -394,8 +425,10 @@ def finetune_student(
     interrupted, last = False, start
     with StopRequest(second_interrupts=True) as stop:
         for it in range(start + 1, cfg.iterations + 1):
+            warm = warm_start(student, teacher, norm, opt_pi, params, cfg, device) if it == 1 else {}  # line 1
             t0, last = time.perf_counter(), it
-            episodes = rollout(student, norm, iteration_items(plan, cfg, it), env_cfg, cfg, walking_policy)  # line 3
+            beta = cfg.beta * cfg.beta_decay ** (it - 1)
+            episodes = rollout(student, norm, iteration_items(plan, cfg, it), env_cfg, cfg, walking_policy, beta=beta)  # line 3
             t_roll = time.perf_counter() - t0
             store(buffer, writer, episodes, written)  # line 4
             t1 = time.perf_counter()
@@ -411,7 +444,9 @@ def finetune_student(
                 "train_success": float(np.mean([e.meta.outcome == "success" for e in episodes])),
                 "train_clean_success": float(np.mean([is_clean_success(e.meta.outcome, e.meta.contact_steps) for e in episodes])),
                 "buffer_frames": buffer.frames,
+                "beta": beta,
                 "val_depth_mse": val_depth_mse(model, val),
+                **warm,
                 **wm_terms,
                 **pi_terms,
             }

@@ -21,6 +21,8 @@ TINY = FinetuneConfig(
     threads=2,
     wm_steps=2,
     policy_steps=3,
+    bc_warmup_steps=4,
+    beta=0.5,
     batch=4,
     seq_len=6,
     burn_in=2,
@@ -80,6 +82,9 @@ def test_finetune_runs_algorithm_1_and_keeps_the_transitions_frozen(tiny_dataset
     for r in rows:
         assert r["env_steps"] > 0 and np.isfinite(r["bc_teacher"]) and np.isfinite(r["val_depth_mse"])
     assert "bc_student" in rows[1] and "wm_loss" in rows[1]
+    # line 1 warm-starts pi_theta on D_teacher once; the DAgger mixture decays per iteration
+    assert np.isfinite(rows[0]["warmup_bc_teacher"]) and "warmup_bc_teacher" not in rows[1]
+    assert rows[0]["beta"] == 0.5 and rows[1]["beta"] == pytest.approx(0.5 * TINY.beta_decay)
     ev = summary["best"]["eval"]
     assert set(ev) == {"seen", "unseen"} and set(ev["seen"]) == set(FAMILIES)
     # the student's episodes are a LeRobot dataset with the teacher's labels beside the executed actions
@@ -89,8 +94,10 @@ def test_finetune_runs_algorithm_1_and_keeps_the_transitions_frozen(tiny_dataset
     assert not validate(ds)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    item = LeRobotDataset("local/student_dataset", root=ds)[0]
-    assert item[TEACHER_ACTION_KEY].shape == (29,) and not torch.equal(item[TEACHER_ACTION_KEY], item["action"])
+    lds = LeRobotDataset("local/student_dataset", root=ds)
+    assert lds[0][TEACHER_ACTION_KEY].shape == (29,)
+    executed_label = [torch.equal(lds[i][TEACHER_ACTION_KEY], lds[i]["action"]) for i in range(20)]
+    assert any(executed_label) and not all(executed_label)  # beta = 0.5: the label was executed on some steps
     # encoders adapted, transitions (K, GRU, prior) exactly as pretrained
     student, _, _ = load_student(out, "last")
     wm, _, _ = load_world_model(tiny_wm)

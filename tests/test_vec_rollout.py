@@ -143,6 +143,22 @@ def test_labels_are_the_teacher_on_the_state_the_policy_acted_on(g1_assets):
         assert (np.abs(e.teacher_action - e.action).max(axis=1) > 1e-3).mean() > 0.9
 
 
+def test_beta_executes_the_teacher_label_on_that_share_of_steps(g1_assets):
+    """DAgger's mixture: beta=1 is the shadowing teacher (every executed action is its label), 0.5
+    executes the label on about half the steps and the policy's action on the rest, the same
+    steps whatever the slot schedule; without a labeler there is nothing to mix."""
+    items = _items(3)
+    full = run_episodes(NoisyStandBatch(), items, SHORT, 3, 2, labeler=PrivilegedTeacher, beta=1.0)
+    for e in full:
+        np.testing.assert_array_equal(e.action, e.teacher_action)
+    half = run_episodes(NoisyStandBatch(), items, SHORT, 3, 2, labeler=PrivilegedTeacher, beta=0.5)
+    executed = np.concatenate([np.all(e.action == e.teacher_action, axis=1) for e in half])
+    assert 0.3 < executed.mean() < 0.7, executed.mean()
+    assert_same_episodes(run_episodes(NoisyStandBatch(), items, SHORT, 1, 1, labeler=PrivilegedTeacher, beta=0.5), half)
+    with pytest.raises(UsageError, match="beta"):
+        run_episodes(NoisyStandBatch(), items, SHORT, beta=0.5)
+
+
 def test_stop_keeps_the_finished_episodes_in_plan_order(g1_assets):
     items = _items(5)
     policy = NoisyStandBatch()
