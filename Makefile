@@ -48,7 +48,7 @@ demo: assets
 	$(BIN)/dwmp eval-wm --checkpoint $(DEMO_RUN) --dataset $(DEMO_DATASET) --windows 32 --json out/demo/eval_wm.json
 	$(BIN)/dwmp inspect episode --dataset $(DEMO_DATASET) --episode 0 --checkpoint $(DEMO_RUN) --save out/demo/inspect_episode0.rrd
 	$(BIN)/dwmp finetune-student --teacher-dataset $(DEMO_DATASET) --world-model $(DEMO_RUN) --out $(DEMO_STUDENT) \
-	  --iterations 2 --episodes-per-iter 4 --envs 4 --policy-steps 20 --wm-steps 5 --eval-every 2 --eval-episodes 1 \
+	  --iterations 2 --episodes-per-iter 4 --envs 4 --policy-steps 20 --bc-warmup-steps 40 --wm-steps 5 --eval-every 2 --eval-episodes 1 \
 	  --max-episode-s 10 $$( [ -f $(DEMO_STUDENT)/last.pt ] && echo --resume )
 	$(BIN)/dwmp eval --policy student:$(DEMO_STUDENT) --scenes ceil,bar,narrow,mbar,mceilbar --split unseen --episodes 1 \
 	  --seed 0 --json out/demo/eval_student.json

@@ -581,6 +581,59 @@ def _student_eval(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("student_lateral")
+def _student_lateral(r: dict, args: dict) -> list[str]:
+    def cell(s: dict) -> str:
+        if not s["episodes"]:
+            return "—"
+        return f"{s['rms_v_lateral']:.3f} m/s · {s['lateral_range']:.3f} m ({s['episodes']})"
+
+    rows = [[name, f"{t['success']:.2f}", *[cell(t[k]) for k in ("seen", "unseen", "all")]] for name, t in r["rows"].items()]
+    out = table(["policy", "Bar success", "seen", "unseen", "all"], rows)
+    who = "; ".join(f"{k}: {v}" for k, v in r["policies"].items())
+    return out + [
+        "",
+        f"Cells: RMS lateral velocity of the base · mean lateral range, within {r['window_m']:g} m of the bar (episodes "
+        f"that reached it); {r['episodes']} Bar scenes per split, the same for every policy (success with contacts "
+        f"allowed). Policies: {who}. Curves: `{r['png']}`.",
+    ]
+
+
+@renders("student_onnx_speed")
+def _student_onnx_speed(r: dict, args: dict) -> list[str]:
+    target = r["target_ms"]
+    rows = []
+    for name, t in r["rows"].items():
+        ms = t["ms"]
+        wm = ms.get("world-model step onnx")
+        rows.append(
+            [
+                f"{name} ({t['representation']}, iteration {t['iteration']})",
+                f"{ms['student onnx']:.3f}",
+                f"{wm:.3f}" if wm is not None else "—",
+                f"{ms['student eager']:.3f}",
+                f"{t['max_abs_diff']:.1e} over {t['steps_compared']} steps",
+                f"**{verdict(ms['student onnx'], target, at_least=False)}**",
+            ]
+        )
+    out = table(
+        [
+            "student",
+            "ONNX step (ms)",
+            "world-model step alone, ONNX (ms)",
+            "torch eager (ms)",
+            "ONNX vs torch",
+            f"≤ {target:g} ms",
+        ],
+        rows,
+    )
+    return out + [
+        "",
+        "Best per-call time over interleaved blocks, batch 1, one CPU thread (ONNX Runtime and torch alike); the "
+        "carried state each step returns is the next step's input (a real student episode's inputs).",
+    ]
+
+
 #: Libraries named in each benchmark's provenance line (all recorded ones stay in the JSON).
 LIBS = {
     "sim_speed": ("mujoco", "onnxruntime"),
@@ -594,6 +647,8 @@ LIBS = {
     "mcap_import_speed": ("mcap", "mcap-ros2-support", "lerobot"),
     "student_rollout_speed": ("mujoco", "torch", "onnxruntime"),
     "student_eval": ("mujoco", "torch", "onnxruntime"),
+    "student_lateral": ("mujoco", "torch", "onnxruntime"),
+    "student_onnx_speed": ("torch", "onnxruntime"),
 }
 
 

@@ -34,7 +34,7 @@ def main() -> None:
         it = [r["iteration"] for r in rows]
         wall, t = [], 0.0
         for r in rows:
-            t += r["rollout_s"] + r["update_s"]
+            t += r["rollout_s"] + r["update_s"] + r.get("warmup_s", 0.0)
             wall.append(t / 60)
         ev = [
             (r["iteration"], w, r["eval_clean_success"], r["eval_success"])
@@ -59,7 +59,7 @@ def main() -> None:
         ax.flat,
         [
             ("evaluation success (every family, seen + unseen)", "iteration", "success"),
-            ("clean success vs wall time (rollouts + updates)", "minutes", "clean success"),
+            ("clean success vs wall time (warm start + rollouts + updates)", "minutes", "clean success"),
             ("behaviour cloning: -log pi(a_teacher | x)", "iteration", "nats per step"),
             ("Fig. 4: held-out teacher depth reconstruction", "iteration", "MSE (far-clip units)"),
         ],

@@ -51,14 +51,19 @@ def table_of(results: list[EpisodeResult]) -> dict:
     return {split: summarise([r for r in results if r.split == split]) for split in SPLITS}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_scene_args(ap, episodes: int, what: str) -> None:
+    """The students and the scenes they are compared on (this script's and student_lateral's)."""
     ap.add_argument("--student", action="append", default=[], help="NAME=RUN_DIR (repeatable)")
-    ap.add_argument("--episodes", type=int, default=20, help="per family and split")
+    ap.add_argument("--episodes", type=int, default=episodes, help=what)
     ap.add_argument("--seed", type=int, default=2_000_000)
     ap.add_argument("--difficulty", type=float, default=0.0)
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--max-episode-s", type=float, default=30.0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_scene_args(ap, 20, "per family and split")
     _record.add_results_arg(ap, "student_eval")
     args = ap.parse_args()
     clock = _record.start()

@@ -124,8 +124,8 @@ def _build_into(path: Path, info: dict, keys: list[str], n: int, tmp: Path, log)
                     bad = np.flatnonzero(~np.isfinite(vals.reshape(len(idx), -1)).all(1))
                     raise DatasetError(f"{f.name}: {k} holds NaN/inf in {len(bad)} frame(s), first frame {idx[bad[0]]}; {hint}")
                 arrays[k][idx] = vals
-            if log:
-                log(f"  {f.name} row group {rg}: {len(idx)} frames")
+    if log:
+        log(f"  decoded {int(seen.sum()):,} frames from {len(data_files(path))} data file(s)")
     if not seen.all():
         raise DatasetError(f"{path}: {int((~seen).sum())} frames missing from the data files")
     for a in arrays.values():

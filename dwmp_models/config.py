@@ -290,7 +290,7 @@ class FinetuneConfig:
     wm_steps: int = setting(20, "World-model (encoder) updates on D_student per iteration (line 5).", min=0)
     policy_steps: int = setting(500, "Policy updates per iteration (line 6).", min=1)
     bc_warmup_steps: int = setting(
-        0,
+        3000,
         "Behaviour-cloning updates on D_teacher alone before the first rollout (line 1: pi_theta starts as an "
         "imitation of the teacher rather than at random, so the first DAgger states are near the teacher's).",
         min=0,
@@ -312,6 +312,23 @@ class FinetuneConfig:
     lambda_bc: float = setting(
         1.0, "lambda_bc: weight of the teacher-action negative log-likelihood (Eq. student_loss).", min=0.0
     )
+    lambda_rl: float = setting(
+        0.0,
+        "Weight of Eq. (student_loss)'s reward term: the advantage-weighted log-likelihood of the executed actions on "
+        "D_student (AWR, Peng et al. 2019), advantages from a critic on the env's discounted return; needs --explore-std.",
+        min=0.0,
+    )
+    explore_std: float = setting(
+        0.0,
+        "Std of Gaussian noise (normalised action units) on the student's mean in training rollouts: the "
+        "alternatives the reward term weighs (evaluation never adds it).",
+        min=0.0,
+    )
+    gamma: float = setting(0.99, "Discount of the env's reward in the returns the critic fits.", min=0.0, max=1.0)
+    awr_temperature: float = setting(
+        1.0, "AWR temperature: weights exp(A / temperature), A normalised by its batch std.", min=1e-3
+    )
+    awr_max_weight: float = setting(20.0, "Clip of the AWR weights.", min=1.0)
     lr: float = setting(3e-4, "Adam learning rate of the policy (and of the raw representation's encoder).", min=0.0)
     wm_lr: float = setting(1e-4, "Adam learning rate of the world model's encoders on D_student.", min=0.0)
     grad_clip: float = setting(100.0, "Clip gradient norms at this.", min=0.0)
@@ -327,5 +344,7 @@ class FinetuneConfig:
     def __post_init__(self):
         check_settings(self)
         check_choice(self.device, DEVICES, "device")
+        if self.lambda_rl > 0 and self.explore_std == 0:
+            raise UsageError("--lambda-rl weighs executed actions against the policy's mean: give the rollouts --explore-std > 0")
         if self.burn_in >= self.seq_len:
             raise UsageError(f"--burn-in {self.burn_in} must be shorter than --seq-len {self.seq_len}")

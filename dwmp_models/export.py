@@ -15,6 +15,7 @@ its first output is ``joint_targets`` (1, 29), the absolute PD targets of the po
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import torch
@@ -69,6 +70,21 @@ def _inputs(depth_shape, state: dict) -> dict[str, torch.Tensor]:
 def _export(step: nn.Module, ins: dict, out_name: str, path: Path | str, metadata: dict | None = None) -> list[str]:
     names = ["prop", "depth", "prev_action", *step.state_keys]
     Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        # the modules' shape asserts read tensor shapes, constant for a traced graph by design
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        _trace(step, ins, names, out_name, path)
+    import onnx
+
+    graph = onnx.load(str(path))
+    if metadata:
+        for k, v in metadata.items():
+            graph.metadata_props.add(key=k, value=v)
+        onnx.save(graph, str(path))
+    return [i.name for i in graph.graph.input]
+
+
+def _trace(step: nn.Module, ins: dict, names: list[str], out_name: str, path: Path | str) -> None:
     torch.onnx.export(
         step,
         tuple(ins[n] for n in names),
@@ -78,14 +94,6 @@ def _export(step: nn.Module, ins: dict, out_name: str, path: Path | str, metadat
         opset_version=17,
         dynamo=False,
     )
-    import onnx
-
-    graph = onnx.load(str(path))
-    if metadata:
-        for k, v in metadata.items():
-            graph.metadata_props.add(key=k, value=v)
-        onnx.save(graph, str(path))
-    return [i.name for i in graph.graph.input]
 
 
 def export_step_onnx(model: WorldModel, path: Path | str) -> list[str]:

@@ -29,8 +29,11 @@ every iteration (``val_depth_mse``) to draw Fig. 4.
 
 Line 6, Eq. (student_loss): lambda_bc x the Gaussian negative log-likelihood of the teacher's
 actions, on D_teacher windows (the teacher acted) and on relabelled D_student windows (the label of
-the student's own states). The reward term of Eq. (student_loss) is not in this loop yet: the
-policy is trained by imitation alone.
+the student's own states), plus the reward term ``lambda_rl`` x advantage-weighted regression
+(AWR) on D_student: the executed actions' log-likelihood weighted by exp(advantage), advantages from
+a critic fitted to the env's discounted return. Rollouts with the policy's mean execute nothing
+but the mean, so the term needs ``explore_std`` > 0 (noise on the mean in training rollouts; the
+paper samples a_t ~ pi_theta). Off by default.
 
 Every iteration ends with a checkpoint (policy, world model, optimisers, every RNG, the replay
 buffer as a pointer into the run's LeRobot dataset, evaluation history): a run killed at any point
@@ -43,8 +46,9 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +71,7 @@ from dwmp_models.batch import Batch, Normalizer
 from dwmp_models.checkpoint import CheckpointError, dataset_identity, load_world_model, save_checkpoint
 from dwmp_models.config import FinetuneConfig, StudentConfig, WorldModelConfig
 from dwmp_models.factory import build_world_model
+from dwmp_models.layers import masked_mean, mlp
 from dwmp_models.replay import ReplayBuffer
 from dwmp_models.student import BEST, LAST, STUDENT_FORMAT, Student, StudentBatchPolicy, build_student, torch_threads
 
@@ -130,11 +135,12 @@ def rollout(
     walking_policy: str,
     labels: bool = True,
     beta: float = 0.0,
+    explore_std: float = 0.0,
 ) -> list[EpisodeData]:
     """The student in ``min(envs, len(items))`` lockstep environments, labelled by the teacher (DAgger);
-    ``beta``: the share of steps where the label is executed instead."""
+    ``beta``: the share of steps where the label is executed instead; ``explore_std``: noise on the mean."""
     envs = min(cfg.envs, len(items))
-    policy = StudentBatchPolicy(student, norm, envs, cfg.device)
+    policy = StudentBatchPolicy(student, norm, envs, cfg.device, explore_std=explore_std)
     labeler = functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking_policy)) if labels else None
     with torch_threads(1):
         return run_episodes(policy, items, env_cfg, envs, cfg.threads, labeler=labeler, phase="student", beta=beta)
@@ -175,32 +181,88 @@ def loss_mask(batch: Batch, burn_in: int) -> torch.Tensor:
     return m
 
 
-def student_loss(student: Student, parts: list[tuple[str, torch.Tensor, torch.Tensor, torch.Tensor, float]], cfg) -> tuple:
-    """Eq. (student_loss) without its reward term: lambda_bc * -log pi(a_teacher | x), on D_teacher and
-    on the relabelled D_student. ``parts``: (name, features x, teacher actions, loss mask, share)."""
-    terms, loss = {}, 0.0
-    for name, x, labels, mask, share in parts:
-        nll = student.nll(x, labels, mask)
-        terms[name] = nll
-        loss = loss + share * nll
-    total = cfg.lambda_bc * loss
+@dataclass
+class Part:
+    """One dataset's share of a policy minibatch: features, the teacher's labels, the loss mask, and for
+    D_student the executed actions and discounted returns the reward term reads."""
+
+    name: str  # bc_teacher | bc_student
+    x: torch.Tensor  # (B, T, F)
+    labels: torch.Tensor  # (B, T, A) normalised teacher actions
+    mask: torch.Tensor  # (B, T)
+    share: float
+    executed: torch.Tensor | None = None  # (B, T, A) normalised executed actions
+    returns: torch.Tensor | None = None  # (B, T)
+
+    def take(self, idx: torch.Tensor) -> Part:
+        opt = lambda v: None if v is None else v[idx]
+        return Part(self.name, self.x[idx], self.labels[idx], self.mask[idx], self.share, opt(self.executed), opt(self.returns))
+
+    @staticmethod
+    def cat(parts: list[Part]) -> Part:
+        opt = lambda vs: None if vs[0] is None else torch.cat(vs)
+        p = parts[0]
+        return Part(
+            p.name,
+            torch.cat([q.x for q in parts]),
+            torch.cat([q.labels for q in parts]),
+            torch.cat([q.mask for q in parts]),
+            p.share,
+            opt([q.executed for q in parts]),
+            opt([q.returns for q in parts]),
+        )
+
+
+def student_loss(student: Student, parts: list[Part], cfg: FinetuneConfig, critic=None) -> tuple:
+    """Eq. (student_loss): lambda_bc * -log pi(a_teacher | x) on D_teacher and on the relabelled D_student,
+    plus, with ``lambda_rl`` > 0, the reward term as advantage-weighted regression (AWR) on D_student:
+    lambda_rl * -mean(w_t log pi(a_t | x_t)) over the executed actions, w_t = exp(A_t / temperature)
+    (clipped), A_t = G_t - V(x_t) normalised by its std; the critic V fits G_t (its loss is returned apart)."""
+    terms, bc = {}, 0.0
+    for p in parts:
+        nll = student.nll(p.x, p.labels, p.mask)
+        terms[p.name] = nll
+        bc = bc + p.share * nll
+    total = cfg.lambda_bc * bc
+    critic_loss = None
+    if critic is not None:
+        (p,) = [q for q in parts if q.returns is not None] or [None]
+        if p is not None:
+            v = critic(p.x.detach()).squeeze(-1)  # the critic never shapes the features (raw trains them)
+            critic_loss = masked_mean((v - p.returns).square(), p.mask)
+            adv = (p.returns - v).detach()
+            valid = p.mask > 0
+            adv = adv / adv[valid].std().clamp_min(1e-6) if valid.sum() > 1 else adv
+            w = torch.exp((adv / cfg.awr_temperature).clamp(max=math.log(cfg.awr_max_weight)))
+            rl = masked_mean(w * student.step_nll(p.x, p.executed), p.mask)
+            terms.update(rl_awr=rl, critic_loss=critic_loss, awr_weight=masked_mean(w, p.mask))
+            total = total + cfg.lambda_rl * rl
     terms["policy_loss"] = total
-    return total, terms
+    return total, critic_loss, terms
 
 
 def draw(teacher: WindowSampler, buffer: ReplayBuffer, norm: Normalizer, n: int, cfg: FinetuneConfig, device) -> list:
     """``n`` windows, ``teacher_share`` of them from D_teacher (all while D_student is empty), as
-    (name, Batch, normalised teacher actions, share) per dataset."""
+    (name, Batch, normalised teacher actions, share, returns or None) per dataset."""
     n_teacher = n if not len(buffer) else round(n * cfg.teacher_share)
     out = []
     if n_teacher:
         tb = Batch.from_windows(teacher.sample(n_teacher), norm, device)
-        out.append(("bc_teacher", tb, tb.action, cfg.teacher_share if len(buffer) else 1.0))
+        out.append(("bc_teacher", tb, tb.action, cfg.teacher_share if len(buffer) else 1.0, None))
     if n - n_teacher > 0:
         w = buffer.sample(n - n_teacher)
         labels = torch.from_numpy(norm.action(w[TEACHER_ACTION_KEY])).to(device)
-        out.append(("bc_student", Batch.from_windows(w, norm, device), labels, 1.0 - cfg.teacher_share))
+        returns = torch.from_numpy(w["return"]).to(device)
+        out.append(("bc_student", Batch.from_windows(w, norm, device), labels, 1.0 - cfg.teacher_share, returns))
     return out
+
+
+def drawn_parts(student: Student, teacher, buffer, norm, cfg: FinetuneConfig, device) -> list[Part]:
+    """One minibatch's :class:`Part` per dataset, its features encoded now."""
+    return [
+        Part(name, student.features(b), labels, loss_mask(b, cfg.burn_in), share, b.action if ret is not None else None, ret)
+        for name, b, labels, share, ret in draw(teacher, buffer, norm, cfg.batch, cfg, device)
+    ]
 
 
 def update_policy(
@@ -213,39 +275,38 @@ def update_policy(
     cfg: FinetuneConfig,
     device,
     steps: int | None = None,
+    critic=None,
+    opt_critic=None,
 ) -> dict:
-    """``steps`` (default ``policy_steps``) Adam steps on L_student. A world model's features only change
-    when its encoders do (line 5), so a pool of ``policy_windows`` windows is encoded once and the steps
-    draw minibatches from it; the raw representation, trained by this loss, encodes every minibatch anew."""
+    """``steps`` (default ``policy_steps``) Adam steps on L_student (and on the critic's fit when the
+    reward term is on). A world model's features only change when its encoders do (line 5), so a pool
+    of ``policy_windows`` windows is encoded once and the steps draw minibatches from it; the raw
+    representation, trained by this loss, encodes every minibatch anew."""
     steps = cfg.policy_steps if steps is None else steps
     acc: dict[str, float] = {}
     pool = None
     if not student.representation.trained_by_policy_loss:
-        pool = {}
+        drawn: dict[str, list[Part]] = {}
         for _ in range(max(1, cfg.policy_windows // cfg.batch)):
-            for name, b, labels, share in draw(teacher, buffer, norm, cfg.batch, cfg, device):
-                x = student.features(b)
-                entry = pool.setdefault(name, [[], [], [], share])
-                for lst, v in zip(entry, (x, labels, loss_mask(b, cfg.burn_in))):
-                    lst.append(v)
-        pool = {k: (torch.cat(x), torch.cat(a), torch.cat(m), share) for k, (x, a, m, share) in pool.items()}
+            for p in drawn_parts(student, teacher, buffer, norm, cfg, device):
+                drawn.setdefault(p.name, []).append(p)
+        pool = [Part.cat(ps) for ps in drawn.values()]
     for _ in range(steps):
         if pool is None:
-            parts = [
-                (k, student.features(b), a, loss_mask(b, cfg.burn_in), sh)
-                for k, b, a, sh in draw(teacher, buffer, norm, cfg.batch, cfg, device)
-            ]
+            parts = drawn_parts(student, teacher, buffer, norm, cfg, device)
         else:
-            parts = []
-            for k, (x, a, m, sh) in pool.items():
-                n = max(1, round(cfg.batch * sh))
-                idx = torch.randint(len(x), (n,))
-                parts.append((k, x[idx], a[idx], m[idx], sh))
-        loss, terms = student_loss(student, parts, cfg)
+            parts = [p.take(torch.randint(len(p.x), (max(1, round(cfg.batch * p.share)),))) for p in pool]
+        loss, critic_loss, terms = student_loss(student, parts, cfg, critic)
         opt.zero_grad(set_to_none=True)
+        if critic_loss is not None:
+            opt_critic.zero_grad(set_to_none=True)
+            loss = loss + critic_loss  # disjoint parameters: the critic's fit does not move the policy
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
+        if critic_loss is not None:
+            torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)
+            opt_critic.step()
         for k, v in terms.items():
             acc[k] = acc.get(k, 0.0) + float(v.detach()) / steps
     return acc
@@ -354,7 +415,9 @@ def finetune_student(
     params = policy_parameters(student)
     opt_pi = torch.optim.Adam(params, lr=cfg.lr)
     opt_wm = torch.optim.Adam(model.encoder_parameters(), lr=cfg.wm_lr) if model is not None else None
-    buffer = ReplayBuffer(cfg.buffer_frames, cfg.seq_len, cfg.seed)
+    critic = mlp(student.representation.feature_dim, 1, scfg.hidden, scfg.layers).to(device) if cfg.lambda_rl > 0 else None
+    opt_critic = torch.optim.Adam(critic.parameters(), lr=cfg.lr) if critic is not None else None
+    buffer = ReplayBuffer(cfg.buffer_frames, cfg.seq_len, cfg.seed, cfg.gamma)
     plan = CollectPlan(families, split, cfg.seed, difficulty)
     identity = dataset_identity(teacher_dataset, tstore.episodes)
     settings = {
@@ -375,6 +438,9 @@ def finetune_student(
         opt_pi.load_state_dict(ck["optim_policy"])
         if opt_wm is not None:
             opt_wm.load_state_dict(ck["optim_wm"])
+        if critic is not None:
+            critic.load_state_dict(ck["critic"])
+            opt_critic.load_state_dict(ck["optim_critic"])
         norm = Normalizer.from_dict(ck["normalizer"])
         start, history, best = int(ck["iteration"]), ck["history"], ck["best"]
     val = Batch.from_windows(val_windows, norm, device) if val_windows is not None else None
@@ -415,6 +481,8 @@ def finetune_student(
                 "student": student.state_dict(),
                 "optim_policy": opt_pi.state_dict(),
                 "optim_wm": opt_wm.state_dict() if opt_wm is not None else None,
+                "critic": critic.state_dict() if critic is not None else None,
+                "optim_critic": opt_critic.state_dict() if opt_critic is not None else None,
                 "rng": _rng(teacher, buffer),
                 "history": history,
                 "best": best,
@@ -425,15 +493,23 @@ def finetune_student(
     interrupted, last = False, start
     with StopRequest(second_interrupts=True) as stop:
         for it in range(start + 1, cfg.iterations + 1):
+            t0 = time.perf_counter()
             warm = warm_start(student, teacher, norm, opt_pi, params, cfg, device) if it == 1 else {}  # line 1
+            if warm:
+                warm["warmup_s"] = time.perf_counter() - t0
             t0, last = time.perf_counter(), it
             beta = cfg.beta * cfg.beta_decay ** (it - 1)
-            episodes = rollout(student, norm, iteration_items(plan, cfg, it), env_cfg, cfg, walking_policy, beta=beta)  # line 3
+            items = iteration_items(plan, cfg, it)
+            episodes = rollout(
+                student, norm, items, env_cfg, cfg, walking_policy, beta=beta, explore_std=cfg.explore_std
+            )  # line 3
             t_roll = time.perf_counter() - t0
             store(buffer, writer, episodes, written)  # line 4
             t1 = time.perf_counter()
             wm_terms = update_world_model(model, buffer, norm, opt_wm, cfg, device)  # line 5
-            pi_terms = update_policy(student, teacher, buffer, norm, opt_pi, params, cfg, device)  # line 6
+            pi_terms = update_policy(
+                student, teacher, buffer, norm, opt_pi, params, cfg, device, None, critic, opt_critic
+            )  # line 6
             steps = sum(len(e) for e in episodes)
             row = {
                 "iteration": it,
@@ -451,9 +527,10 @@ def finetune_student(
                 **pi_terms,
             }
             if it % cfg.eval_every == 0 or it == cfg.iterations:
+                t2 = time.perf_counter()
                 res = evaluate_student(student, norm, families, cfg, difficulty, env_cfg, walking_policy)
                 score, loose = mean_success(res), mean_success(res, "success")
-                row.update(eval_clean_success=score, eval_success=loose)
+                row.update(eval_clean_success=score, eval_success=loose, eval_s=time.perf_counter() - t2)
                 history.append({"iteration": it, "eval": res, "clean_success": score, "success": loose})
                 # best: clean success (the paper's metric), ties broken by success with contacts allowed
                 if best is None or (score, loose) > (best["clean_success"], best.get("success", 0.0)):

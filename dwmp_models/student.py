@@ -158,12 +158,15 @@ class Student(nn.Module):
         x = self.representation.windows(batch)
         return x if self.representation.trained_by_policy_loss else x.detach()
 
-    def nll(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """-log pi(a | x) summed over the joints, mean over valid (B, T) steps (the BC term of Eq. student_loss)."""
+    def step_nll(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """-log pi(a | x) summed over the joints, per step (B, T)."""
         assert action.shape == (*x.shape[:-1], ACTION_DIM), f"action {tuple(action.shape)} for features {tuple(x.shape)}"
         mean, std = self.policy(x)
-        nll = 0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI
-        return masked_mean(nll.sum(-1), mask)
+        return (0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI).sum(-1)
+
+    def nll(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """-log pi(a | x) summed over the joints, mean over valid (B, T) steps (the BC term of Eq. student_loss)."""
+        return masked_mean(self.step_nll(x, action), mask)
 
 
 # ---------------------------------------------------------------- observations -> network inputs
@@ -206,17 +209,21 @@ class StudentBatchPolicy:
     every env slot that acts this step. The slots' recurrent states live in one tensor per state key
     (slot-major), gathered and written back by index: no per-slot work on the control-step path."""
 
-    def __init__(self, student: Student, norm: Normalizer, slots: int, device: str = "cpu"):
+    def __init__(self, student: Student, norm: Normalizer, slots: int, device: str = "cpu", explore_std: float = 0.0):
         self.student, self.norm, self.device = student.eval(), norm, torch.device(device)
         self.policy_id = f"student/{student.cfg.representation}"
         self._initial = student.representation.initial_state(1, self.device)
         self.state: State = {k: v.repeat(slots, *([1] * (v.dim() - 1))) for k, v in self._initial.items()}
         self.first = np.ones(slots, bool)
+        #: Gaussian noise on the mean (normalised units) for training rollouts, from each episode's seed.
+        self.explore_std = explore_std
+        self.rngs: dict[int, np.random.Generator] = {}
 
     def reset(self, slot: int, scene: SceneRecord, seed: int) -> None:
         for k, v in self._initial.items():
             self.state[k][slot] = v[0]
         self.first[slot] = True
+        self.rngs[slot] = np.random.default_rng([seed, 32452843])
 
     @torch.inference_mode()
     def act(self, slots: list[int], obs: list[Observation]) -> np.ndarray:
@@ -228,6 +235,9 @@ class StudentBatchPolicy:
             self.state[k][idx] = v
         self.first[slots] = False
         mean, _ = self.student.policy(x)
+        if self.explore_std > 0:
+            noise = np.stack([self.rngs[s].normal(0.0, self.explore_std, ACTION.size) for s in slots])
+            mean = mean + torch.from_numpy(noise.astype(np.float32)).to(mean.device)
         return to_joint_targets(mean, self.norm)
 
 

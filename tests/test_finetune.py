@@ -23,6 +23,8 @@ TINY = FinetuneConfig(
     policy_steps=3,
     bc_warmup_steps=4,
     beta=0.5,
+    lambda_rl=0.5,
+    explore_std=0.3,
     batch=4,
     seq_len=6,
     burn_in=2,
@@ -85,6 +87,9 @@ def test_finetune_runs_algorithm_1_and_keeps_the_transitions_frozen(tiny_dataset
     # line 1 warm-starts pi_theta on D_teacher once; the DAgger mixture decays per iteration
     assert np.isfinite(rows[0]["warmup_bc_teacher"]) and "warmup_bc_teacher" not in rows[1]
     assert rows[0]["beta"] == 0.5 and rows[1]["beta"] == pytest.approx(0.5 * TINY.beta_decay)
+    # the reward term (AWR on D_student) and its critic's fit
+    for r in rows:
+        assert np.isfinite(r["rl_awr"]) and np.isfinite(r["critic_loss"]) and 0 < r["awr_weight"] <= TINY.awr_max_weight
     ev = summary["best"]["eval"]
     assert set(ev) == {"seen", "unseen"} and set(ev["seen"]) == set(FAMILIES)
     # the student's episodes are a LeRobot dataset with the teacher's labels beside the executed actions
@@ -158,6 +163,8 @@ def test_cli_finetune_eval_and_onnx_export(tiny_dataset, tiny_wm, tmp_path):
         1,
         "--policy-steps",
         2,
+        "--bc-warmup-steps",
+        2,
         "--policy-windows",
         8,
         "--batch",
@@ -219,3 +226,11 @@ def test_cli_finetune_eval_and_onnx_export(tiny_dataset, tiny_wm, tmp_path):
         got = sess.run(None, {n: obs[n].numpy() if n in obs else onnx_state[n] for n in names})
         np.testing.assert_allclose(got[0], want, atol=1e-4, rtol=1e-4)
         onnx_state = dict(zip(list(state), got[1:]))
+
+
+def test_discounted_returns_and_the_reward_term_needs_exploration():
+    from dwmp_models.replay import discounted_returns
+
+    np.testing.assert_allclose(discounted_returns(np.array([1.0, 0.0, 2.0], np.float32), 0.5), [1.5, 1.0, 2.0])
+    with pytest.raises(DwmpError, match="explore-std"):
+        FinetuneConfig(lambda_rl=1.0)

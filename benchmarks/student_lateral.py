@@ -1,0 +1,146 @@
+"""The paper's Fig. 6-7: the base's lateral velocity and lateral position while crossing Bar, for
+students with and without the Koopman representation (and the teacher beside them).
+
+Each student crosses the same Bar scenes (seen and unseen, the policy's mean, lockstep envs); every
+episode is put in its bar's own frame: ``u`` the signed distance from the bar along its normal
+(negative before it), ``lateral`` the position along the bar, and its rate. The PNG draws every
+episode thinly and the mean per 5 cm bin of ``u`` boldly; the table gives the RMS lateral velocity
+and the lateral range within ``--window`` metres of the bar (the paper's claim: the Koopman latent
+gives a steadier, less swaying crossing).
+
+    python benchmarks/student_lateral.py --student dwmp=runs/student_dwmp --student dwmp-nokoopman=runs/student_nokoop \\
+        [--episodes 10] [--out benchmarks/student_lateral.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import _record
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from student_eval import add_scene_args, scenes
+
+from dwmp_data.collect import item_scene
+from dwmp_data.episodes import EpisodeData
+from dwmp_data.sim.env import EnvConfig
+from dwmp_data.sim.scenes import SPLITS, SceneRecord
+from dwmp_data.spec import CONTROL_HZ, PRIVILEGED
+from dwmp_data.teachers.teacher import PrivilegedTeacher
+from dwmp_data.vec_rollout import TeacherBatchPolicy, run_episodes
+from dwmp_models.student import StudentBatchPolicy, load_student, torch_threads
+
+BIN_M = 0.05
+
+
+def bar_frame(scene: SceneRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centre, normal, along) of the scene's first bar, unit vectors in the world's xy plane."""
+    bar = next(c for c in scene.components if c.kind == "bar")
+    n = np.array([math.cos(bar.yaw), math.sin(bar.yaw)])
+    return np.asarray(bar.center[:2], float), n, np.array([-n[1], n[0]])
+
+
+def crossing(ep: EpisodeData, scene: SceneRecord) -> dict[str, np.ndarray]:
+    """The base in the bar's frame, every step: u (along the normal, < 0 before the bar), lateral, its rate."""
+    c, n, t = bar_frame(scene)
+    xy = np.stack([PRIVILEGED.get(p, "base_pos_w")[:2] for p in ep.privileged]) - c
+    u, lat = xy @ n, xy @ t
+    if u[0] > 0:  # the robot starts on the far side of the normal: flip so it walks towards +u
+        u, lat = -u, -lat
+    return {"u": u, "lateral": lat, "v_lateral": np.gradient(lat) * CONTROL_HZ}
+
+
+def summary(curves: list[dict], window: float) -> dict:
+    """RMS lateral velocity and mean lateral range within ``window`` of the bar, over episodes that reach it."""
+    v, span = [], []
+    for cv in curves:
+        near = np.abs(cv["u"]) < window
+        if near.sum() >= 2:
+            v.append(cv["v_lateral"][near])
+            span.append(float(np.ptp(cv["lateral"][near])))
+    if not v:
+        return {"episodes": 0, "rms_v_lateral": None, "lateral_range": None}
+    return {
+        "episodes": len(v),
+        "rms_v_lateral": float(np.sqrt(np.mean(np.concatenate(v) ** 2))),
+        "lateral_range": float(np.mean(span)),
+    }
+
+
+def binned(curves: list[dict], key: str, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    edges = np.arange(lo, hi + BIN_M, BIN_M)
+    u = np.concatenate([c["u"] for c in curves])
+    y = np.concatenate([c[key] for c in curves])
+    idx = np.digitize(u, edges) - 1
+    mean = np.array([y[idx == i].mean() if np.any(idx == i) else np.nan for i in range(len(edges) - 1)])
+    return (edges[:-1] + edges[1:]) / 2, mean
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_scene_args(ap, 10, "Bar scenes per split")
+    ap.add_argument("--window", type=float, default=0.5, help="metres either side of the bar the summary covers")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/student_lateral.png"))
+    _record.add_results_arg(ap, "student_lateral")
+    args = ap.parse_args()
+    if not args.student:
+        ap.error("give at least one --student NAME=RUN_DIR")
+    clock = _record.start()
+    items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == "bar"]
+    env_cfg = EnvConfig(max_time_s=args.max_episode_s)
+    policies = {
+        "teacher": (TeacherBatchPolicy(PrivilegedTeacher, shadow=True), "privileged teacher (fastsac), on the env's clock")
+    }
+    for spec in args.student:
+        name, _, run = spec.partition("=")
+        student, norm, ck = load_student(Path(run))
+        desc = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
+        policies[name] = (StudentBatchPolicy(student, norm, args.envs), desc)
+
+    fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
+    rows, meta = {}, {}
+    lo, hi = -1.5, 1.0
+    for k, (name, (policy, desc)) in enumerate(policies.items()):
+        with torch_threads(1):
+            eps = run_episodes(policy, items, env_cfg, args.envs, 2)
+        curves = [crossing(e, item_scene(it)) for e, it in zip(eps, items)]
+        rows[name] = {split: summary([c for c, e in zip(curves, eps) if e.meta.split == split], args.window) for split in SPLITS}
+        rows[name]["all"] = summary(curves, args.window)
+        rows[name]["success"] = float(np.mean([e.meta.outcome == "success" for e in eps]))
+        meta[name] = desc
+        colour = f"C{k}"
+        for cv in curves:
+            keep = (cv["u"] > lo) & (cv["u"] < hi)
+            ax[0].plot(cv["u"][keep], cv["v_lateral"][keep], color=colour, alpha=0.15, lw=0.7)
+            ax[1].plot(cv["u"][keep], cv["lateral"][keep], color=colour, alpha=0.15, lw=0.7)
+        for a, key in zip(ax, ("v_lateral", "lateral")):
+            x, m = binned(curves, key, lo, hi)
+            a.plot(x, m, color=colour, lw=2.2, label=f"{name} (mean of {len(curves)})")
+        print(f"{name:16s} " + " ".join(f"{s}: {rows[name][s]}" for s in (*SPLITS, "all")))
+    for a in ax:
+        a.axvline(0.0, color="k", lw=1, ls="--")
+        a.grid(alpha=0.3)
+    ax[0].set_ylabel("lateral velocity (m/s)")
+    ax[1].set_ylabel("lateral position (m)")
+    ax[1].set_xlabel("distance past the bar along its normal (m)")
+    ax[0].set_title("Crossing Bar: lateral motion of the base (Fig. 6-7)")
+    ax[0].legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    _record.write(
+        args.results,
+        "student_lateral",
+        args,
+        {"rows": rows, "policies": meta, "episodes": args.episodes, "window_m": args.window, "png": str(args.out)},
+        clock,
+    )
+
+
+if __name__ == "__main__":
+    main()
