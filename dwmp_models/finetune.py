@@ -77,8 +77,9 @@ from dwmp_models.student import BEST, LAST, STUDENT_FORMAT, Student, StudentBatc
 
 #: Evaluation scenes use their own seeds, far from the training plan's (seed + i).
 EVAL_SEED = 1_000_000
-#: Settings a resumed run may change; anything else must match the checkpoint.
-RESUMABLE = frozenset({"iterations", "eval_every", "threads", "device"})
+#: Settings a resumed run may change; anything else must match the checkpoint. (The warm start is
+#: done before the first checkpoint, so its length cannot change what a resumed run does.)
+RESUMABLE = frozenset({"iterations", "eval_every", "threads", "device", "bc_warmup_steps"})
 VAL_WINDOWS = 32
 METRICS = "metrics.jsonl"
 
@@ -226,7 +227,7 @@ def student_loss(student: Student, parts: list[Part], cfg: FinetuneConfig, criti
     total = cfg.lambda_bc * bc
     critic_loss = None
     if critic is not None:
-        (p,) = [q for q in parts if q.returns is not None] or [None]
+        p = next((q for q in parts if q.returns is not None), None)  # D_student's part
         if p is not None:
             v = critic(p.x.detach()).squeeze(-1)  # the critic never shapes the features (raw trains them)
             critic_loss = masked_mean((v - p.returns).square(), p.mask)
@@ -594,9 +595,12 @@ def _load_resume(path: Path, settings: dict, identity: str) -> dict:
     ck = read_checkpoint(path, STUDENT_FORMAT, "dwmp student checkpoint", "train one with `dwmp finetune-student`")
     old = ck["settings"]
     diff = {}
+    # a setting added after the run started is compared at its default (what the run did without it)
+    defaults = asdict(FinetuneConfig())
     for k, v in settings.items():
         if k == "finetune":
-            diff.update({f: (old[k].get(f), x) for f, x in v.items() if f not in RESUMABLE and old[k].get(f) != x})
+            was = {f: old[k].get(f, defaults[f]) for f in v}
+            diff.update({f: (was[f], x) for f, x in v.items() if f not in RESUMABLE and was[f] != x})
         elif old.get(k) != v:
             diff[k] = (old.get(k), v)
     if diff:

@@ -234,3 +234,20 @@ def test_discounted_returns_and_the_reward_term_needs_exploration():
     np.testing.assert_allclose(discounted_returns(np.array([1.0, 0.0, 2.0], np.float32), 0.5), [1.5, 1.0, 2.0])
     with pytest.raises(DwmpError, match="explore-std"):
         FinetuneConfig(lambda_rl=1.0)
+
+
+def test_resume_refuses_changed_settings_and_accepts_ones_added_since(tiny_dataset, tiny_wm, tmp_path):
+    """A changed training setting is refused by name; the warm start's length (done before the first
+    checkpoint) may change; a setting the checkpoint predates counts as its default."""
+    from dwmp_models.checkpoint import CheckpointError
+
+    out = tmp_path / "run"
+    one = replace(TINY, iterations=1, eval_every=1)
+    _run(tiny_dataset, tiny_wm, out, one)
+    with pytest.raises(CheckpointError, match="lr"):
+        _run(tiny_dataset, tiny_wm, out, replace(one, iterations=2, lr=1e-3), resume=True)
+    ck = torch.load(out / "last.pt", weights_only=False)
+    del ck["settings"]["finetune"]["awr_temperature"]  # as a run started before the option existed
+    torch.save(ck, out / "last.pt")
+    summary = _run(tiny_dataset, tiny_wm, out, replace(one, iterations=2, bc_warmup_steps=99), resume=True)
+    assert summary["iteration"] == 2
