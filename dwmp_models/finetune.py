@@ -70,6 +70,7 @@ from dwmp_data.vec_rollout import run_episodes
 from dwmp_models.batch import Batch, Normalizer
 from dwmp_models.checkpoint import CheckpointError, dataset_identity, load_world_model, save_checkpoint
 from dwmp_models.config import FinetuneConfig, StudentConfig, WorldModelConfig
+from dwmp_models.evaluate import masked_depth_mse
 from dwmp_models.factory import build_world_model
 from dwmp_models.layers import masked_mean, mlp
 from dwmp_models.replay import ReplayBuffer
@@ -353,12 +354,13 @@ def mean_success(summary: dict, key: str = "clean_success") -> float:
 
 @torch.no_grad()
 def val_depth_mse(model, batch: Batch | None) -> float | None:
-    """Fig. 4: per-pixel depth reconstruction MSE of held-out teacher windows (units of the far clip)."""
+    """Fig. 4: per-pixel depth reconstruction MSE of held-out teacher windows (units of the far clip),
+    over the valid pixels only, as ``dwmp pretrain`` and ``eval-wm`` report it."""
     if model is None or batch is None:
         return None
     was = model.training
     model.eval()
-    out = float((model.reconstruct(batch)["depth"] - batch.depth).square().mean())
+    out = float(masked_depth_mse(model.reconstruct(batch)["depth"], batch.depth))
     model.train(was)
     return out
 
