@@ -19,49 +19,48 @@ import numpy as np
 import torch
 from world_model_speed import best_block_ms
 
-from dwmp_data.collect import CollectPlan
-from dwmp_data.features import FEATURE, MODEL_KEYS
-from dwmp_data.sim.env import EnvConfig
-from dwmp_data.vec_rollout import run_episodes
-from dwmp_models.batch import Batch
+from dwmp_data.collect import CollectPlan, item_scene
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.spec import CONTROL_HZ
 from dwmp_models.export import _StudentStep, export_step_onnx, export_student_onnx, onnx_session
-from dwmp_models.student import StudentBatchPolicy, load_student, torch_threads
+from dwmp_models.student import StudentPolicy, load_student, network_inputs, torch_threads
 
 TARGET_MS = 0.2
 
 
 def episode_inputs(student, norm, steps: int) -> list[dict[str, np.ndarray]]:
-    """Per-step graph inputs (batch 1) from one student episode on a ceil scene, as the robot feeds them."""
-    item = CollectPlan(("ceil",), "seen", 0).items(0, 1)
+    """Per-step graph inputs (batch 1) along one student episode on a ceil scene, made by the same
+    ``network_inputs`` the rollouts feed the networks with."""
+    item = CollectPlan(("ceil",), "seen", 0).item(0)
+    scene = item_scene(item)
+    env, policy = G1ObstacleEnv(EnvConfig(max_time_s=steps / CONTROL_HZ)), StudentPolicy(student, norm)
+    obs, out = env.reset(scene, seed=item.seed), []
+    policy.reset(scene, item.seed)
     with torch_threads(1):
-        (ep,) = run_episodes(StudentBatchPolicy(student, norm, 1), item, EnvConfig(max_time_s=steps / 50), 1, 1)
-    w = {k: getattr(ep, FEATURE[k].field)[None] for k in MODEL_KEYS}  # one window: the whole episode
-    b = Batch.from_windows(w, norm)
-    prev = torch.cat([torch.zeros(1, 1, b.action.shape[-1]), b.action[:, :-1]], 1)
-    return [
-        {"prop": b.prop[:, t].numpy(), "depth": b.depth[:, t].numpy(), "prev_action": prev[:, t].numpy()}
-        for t in range(b.shape[1])
-    ]
+        for t in range(steps):
+            prop, depth, prev = network_inputs([obs], np.array([t == 0]), norm, student.depth_shape)
+            out.append({"prop": prop, "depth": depth, "prev_action": prev})
+            obs, _, terminated, truncated, _ = env.step(policy.act(obs), None)
+            if terminated or truncated:
+                break
+    return out
 
 
-def carried_diff(sess, step_torch, state_keys, inputs) -> float:
-    """Largest |ONNX - torch| of the first output over a carried sequence."""
-    state_np = None
-    state_t = None
+def carried_diff(sess, step: _StudentStep, initial: dict[str, torch.Tensor], inputs) -> float:
+    """Largest |ONNX - torch| of the joint targets over a carried sequence (each step's new state
+    is the next step's input, on both sides)."""
+    names = [i.name for i in sess.get_inputs()]
+    state_np, state_t = {k: v.numpy() for k, v in initial.items()}, dict(initial)
     worst = 0.0
     for ins in inputs:
-        if state_np is None:
-            state_np = {k: v.numpy() for k, v in step_torch.initial.items()}
-            state_t = dict(step_torch.initial)
         feed = {**ins, **state_np}
-        outs = sess.run(None, {k: feed[k] for k in [i.name for i in sess.get_inputs()]})
+        outs = sess.run(None, {k: feed[k] for k in names})
         with torch.inference_mode():
-            ref = step_torch(
-                *(torch.from_numpy(ins[k]) for k in ("prop", "depth", "prev_action")), *(state_t[k] for k in state_keys)
-            )
+            args = (torch.from_numpy(ins[k]) for k in ("prop", "depth", "prev_action"))
+            ref = step(*args, *(state_t[k] for k in step.state_keys))
         worst = max(worst, float(np.abs(outs[0] - ref[0].numpy()).max()))
-        state_np = {k: o for k, o in zip(state_keys, outs[1:])}
-        state_t = {k: r for k, r in zip(state_keys, ref[1:])}
+        state_np = dict(zip(step.state_keys, outs[1:]))
+        state_t = dict(zip(step.state_keys, ref[1:]))
     return worst
 
 
@@ -73,10 +72,10 @@ def measure(run: Path, steps: int, calls: int, tmp: Path) -> dict:
     export_student_onnx(student, norm, path)
     sess = onnx_session(path, threads=1)
     step = _StudentStep(student, norm).eval()
-    step.initial = student.representation.initial_state(1)
+    initial = student.representation.initial_state(1)
     keys = step.state_keys
-    diff = carried_diff(sess, step, keys, inputs)
-    feed0 = {**inputs[len(inputs) // 2], **{k: v.numpy() for k, v in step.initial.items()}}
+    diff = carried_diff(sess, step, initial, inputs)
+    feed0 = {**inputs[len(inputs) // 2], **{k: v.numpy() for k, v in initial.items()}}
     feed = {i.name: feed0[i.name] for i in sess.get_inputs()}
     t_in = {k: torch.from_numpy(v) for k, v in feed0.items()}
 

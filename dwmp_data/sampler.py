@@ -96,7 +96,8 @@ def _build_into(path: Path, info: dict, keys: list[str], n: int, tmp: Path, log)
             shape = () if shape == (1,) else shape
         arrays[k] = np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=dtype, shape=(n, *shape))
     seen = np.zeros(n, dtype=bool)
-    for f in data_files(path):
+    files = data_files(path)
+    for f in files:
         pf = pq.ParquetFile(f)
         for rg in range(pf.num_row_groups):
             t = pf.read_row_group(rg, columns=["index", "frame_index", "timestamp", *keys])
@@ -125,7 +126,7 @@ def _build_into(path: Path, info: dict, keys: list[str], n: int, tmp: Path, log)
                     raise DatasetError(f"{f.name}: {k} holds NaN/inf in {len(bad)} frame(s), first frame {idx[bad[0]]}; {hint}")
                 arrays[k][idx] = vals
     if log:
-        log(f"  decoded {int(seen.sum()):,} frames from {len(data_files(path))} data file(s)")
+        log(f"  decoded {int(seen.sum()):,} frames from {len(files)} data file(s)")
     if not seen.all():
         raise DatasetError(f"{path}: {int((~seen).sum())} frames missing from the data files")
     for a in arrays.values():
