@@ -84,6 +84,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrain-steps", type=int, default=20)
     ap.add_argument("--keep", type=Path, default=None, help="work here and keep the dataset, run and .rrd")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per cache state; the fastest is reported")
     _record.add_results_arg(ap, "inspect_speed")
     args = ap.parse_args()
     clock = _record.start()
@@ -111,18 +112,21 @@ def main() -> None:
         print(f"pretrained the default-size dwmp model for {args.pretrain_steps} steps in {time.perf_counter() - t0:.1f} s")
 
         cmd = inspect_cmd(data, run, rrd)
-        results = {}
+        results, walls = {}, {}
+        env = dict(os.environ, HF_HUB_OFFLINE="1", DWMP_CACHE=str(work / "frame_cache"))
         for label in ("cold frame cache", "warm frame cache"):
-            env = dict(os.environ, HF_HUB_OFFLINE="1", DWMP_CACHE=str(work / "frame_cache"))
-            if label.startswith("cold"):
-                shutil.rmtree(work / "frame_cache", ignore_errors=True)
-            t0 = time.perf_counter()
-            r = subprocess.run([sys.executable, "-m", "cli.main", *cmd[1:]], capture_output=True, text=True, env=env)
-            wall = time.perf_counter() - t0
-            if r.returncode != 0:
-                raise SystemExit(f"inspect failed ({r.returncode}):\n{r.stderr[-3000:]}")
-            inner = re.search(r"in ([0-9.]+) s;", " ".join(r.stdout.split()))
-            results[label] = (wall, float(inner.group(1)) if inner else float("nan"))
+            for _ in range(args.repeat):  # the best of N: the machine is shared, the noise one-sided
+                if label.startswith("cold"):
+                    shutil.rmtree(work / "frame_cache", ignore_errors=True)
+                t0 = time.perf_counter()
+                r = subprocess.run([sys.executable, "-m", "cli.main", *cmd[1:]], capture_output=True, text=True, env=env)
+                wall = time.perf_counter() - t0
+                if r.returncode != 0:
+                    raise SystemExit(f"inspect failed ({r.returncode}):\n{r.stderr[-3000:]}")
+                inner = re.search(r"in ([0-9.]+) s;", " ".join(r.stdout.split()))
+                walls.setdefault(label, []).append(round(wall, 2))
+                if label not in results or wall < results[label][0]:
+                    results[label] = (wall, float(inner.group(1)) if inner else float("nan"))
         verify = subprocess.run(
             [str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(rrd)], capture_output=True, text=True
         )
@@ -132,8 +136,8 @@ def main() -> None:
         for label, (wall, inner) in results.items():
             ok = "ok" if wall <= TARGET_S else "OVER"
             print(
-                f"{steps} steps, {label:16s}: {wall:5.2f} s wall (process start to exit; {inner:.2f} s inside the command)"
-                f"  target <= {TARGET_S:.0f} s: {ok}"
+                f"{steps} steps, {label:16s}: {wall:5.2f} s wall, best of {args.repeat} {walls[label]} (process start to "
+                f"exit; {inner:.2f} s inside the command)  target <= {TARGET_S:.0f} s: {ok}"
             )
         _record.write(
             args.results,
@@ -145,7 +149,11 @@ def main() -> None:
                 "inspect_command": " ".join(inspect_cmd("DATASET", "RUN", "episode.rrd")),
                 "recording_mb": rrd_mb,
                 "rrd_verify_ok": verify.returncode == 0,
-                "runs": {label.split()[0]: {"wall_s": wall, "inner_s": inner} for label, (wall, inner) in results.items()},
+                "repeat": args.repeat,
+                "runs": {
+                    label.split()[0]: {"wall_s": wall, "inner_s": inner, "walls_s": walls[label]}
+                    for label, (wall, inner) in results.items()
+                },
                 "target_s": TARGET_S,
             },
             clock,

@@ -506,8 +506,22 @@ def _koopman_compare(r: dict, args: dict) -> list[str]:
 
 @renders("inspect_speed")
 def _inspect_speed(r: dict, args: dict) -> list[str]:
-    rows = [[k, f"{x['wall_s']:.2f}", f"{x['inner_s']:.2f}" if x["inner_s"] is not None else "—"] for k, x in r["runs"].items()]
-    out = table(["frame cache", "s wall (process start to exit)", "s inside the command"], rows)
+    rows = [
+        [
+            k,
+            f"{x['wall_s']:.2f}",
+            f"{x['inner_s']:.2f}" if x["inner_s"] is not None else "—",
+            ", ".join(f"{w:.2f}" for w in x.get("walls_s", [x["wall_s"]])),
+        ]
+        for k, x in r["runs"].items()
+    ]
+    head = [
+        "frame cache",
+        f"s wall (process start to exit, best of {r.get('repeat', 1)})",
+        "s inside the command",
+        "every run (s)",
+    ]
+    out = table(head, rows)
     cold = r["runs"]["cold"]["wall_s"]
     return out + [
         "",

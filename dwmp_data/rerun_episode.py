@@ -9,12 +9,15 @@ Everything per frame goes out column-wise (``send_columns``), one call per entit
 | ``proprio/<block>[/<group>]``    | Scalars          | ``observation.state`` / ``.target`` per wire-format block; joint   |
 |                                  |                  | blocks split by ``spec.JOINT_GROUPS``, series named by joint      |
 | ``action/joint_target/<group>``  | Scalars          | the PD position targets                                           |
-| ``episode/reward``, ``/return``  | Scalars          | ``next.reward`` and its running sum                               |
-| ``episode/done``, ``/success``   | Scalars (points) | a marker (value 1) on each frame where the flag is set            |
-| ``episode/events``               | TextLog          | the same frames in words (the outcome)                            |
+| ``episode/reward``               | Scalars          | ``next.reward`` less the success bonus (its own scale)            |
+| ``episode/return``               | Scalars          | the running sum of ``next.reward``, bonus included                |
+| ``episode/done``, ``/success``   | Scalars (points) | a marker on the reward curve on each frame where the flag is set  |
+| ``episode/events``               | TextLog          | the same frames in words (the outcome, the bonus)                 |
 | ``episode/metadata``             | TextDocument     | the episode's metadata and scene record (markdown)                |
 | ``world/floor``                  | Boxes3D          | a floor slab under everything (static)                            |
-| ``world/obstacles/{boxes,cylinders}`` | Boxes3D / Cylinders3D | the primitives stored in ``observation.privileged`` (static) |
+| ``world/obstacles/{boxes,cylinders}`` | Boxes3D / Cylinders3D | the primitives stored in ``observation.privileged`` (static), |
+|                                  |                  | coloured by what they are (:func:`describe_obstacles`)            |
+| ``world/obstacles/labels``       | Points3D         | one label per obstacle: "ceiling 1.17 m", "bar 0.08 m", "slit 0.40 m" |
 | ``world/target``                 | Points3D         | ``target_w`` per frame                                            |
 | ``world/base_trajectory``        | LineStrips3D     | the pelvis path of the whole episode (static)                     |
 | ``world/robot``                  | LineStrips3D     | the G1's kinematic tree per frame (forward kinematics of the      |
@@ -28,6 +31,12 @@ The depth camera's intrinsics are :class:`~dwmp_data.sim.depth.DepthConfig`'s (d
 store a field of view; ``dwmp collect`` always uses the default). :func:`episode_blueprint` lays
 the views out; :func:`record` writes the recording to an .rrd file, a spawned viewer or a served
 web viewer.
+
+What a user sees first (issue 15): the viewer opens following the recording to its last frame
+(:data:`OPEN_PLAY_STATE`; Rerun's blueprint cannot place the time cursor), so every view is chosen
+to hold data there; view titles fit a 1600 px screen (:data:`MAX_TITLE` in the depth grid);
+plots with more than :data:`LEGEND_MAX_SERIES` series hide their legend (hovering names a curve);
+truth is drawn as lines and predictions as markers in a tint of the truth's colour.
 """
 
 from __future__ import annotations
@@ -53,6 +62,7 @@ import rerun.blueprint as rrb
 from dwmp_data.episodes import MM_PER_M, EpisodeData, depth_to_m
 from dwmp_data.errors import UsageError
 from dwmp_data.sim.depth import DepthConfig, pixel_rays
+from dwmp_data.sim.rewards import RewardConfig
 from dwmp_data.sim.robot import replay_kinematics
 from dwmp_data.sim.scenes import FAMILIES, SceneError, make_scene, primitive_quat, primitives_from_privileged
 from dwmp_data.spec import (
@@ -78,6 +88,7 @@ REWARD, RETURN, DONE, SUCCESS = "episode/reward", "episode/return", "episode/don
 EVENTS, METADATA = "episode/events", "episode/metadata"
 WORLD = "world"
 FLOOR, BOXES, CYLINDERS = "world/floor", "world/obstacles/boxes", "world/obstacles/cylinders"
+LABELS = "world/obstacles/labels"
 TARGET_POINT, TRAJECTORY, ROBOT = "world/target", "world/base_trajectory", "world/robot"
 CAMERA, PINHOLE, DEPTH_POINTS = "world/camera", "world/camera/image", "world/depth_points"
 
@@ -99,6 +110,15 @@ PALETTE = np.array(
     ],
     np.uint8,
 )
+#: How a prediction differs from the truth it predicts, the same in every plot: truth is a line in
+#: its series' colour, a prediction is markers (one shape per mode) in a lighter tint of that colour.
+PREDICTION_MARKERS = {"rolling": "cross", "openloop": "circle"}
+PREDICTION_TINT = 0.55  # share of white mixed into a predicted series' colour
+#: A plot shows its legend (top right) for 2 up to this many series: beyond it the legend would
+#: cover the curves (hovering a curve names it), and one series is named by the plot's title.
+LEGEND_MAX_SERIES = 3
+#: Longest view title that fits a depth-grid cell at 1600 px without being cut off.
+MAX_TITLE = 14
 
 
 # ---------------------------------------------------------------- column helpers
@@ -125,6 +145,12 @@ def send_depth(
     rec.send_columns(path, indexes=time_columns(frames), columns=rr.DepthImage.columns(buffer=buf))
 
 
+def tint(colors: np.ndarray, amount: float = PREDICTION_TINT) -> np.ndarray:
+    """``colors`` mixed with white: a prediction's colour beside its truth's."""
+    c = np.asarray(colors, np.float64)
+    return np.round(c + (255.0 - c) * amount).astype(np.uint8)
+
+
 def send_series(
     rec: rr.RecordingStream,
     path: str,
@@ -133,13 +159,19 @@ def send_series(
     frames: np.ndarray,
     width: float = 1.5,
     colors: np.ndarray | None = None,
+    marker: str | None = None,
 ) -> None:
-    """(n, k) values as k named line series of one entity."""
+    """(n, k) values as k named series of one entity: lines, or with ``marker`` points of that
+    shape (see :data:`PREDICTION_MARKERS`)."""
     values = np.asarray(values, np.float64).reshape(len(frames), -1)
     k = values.shape[1]
     assert len(names) == k, (path, names, values.shape)
     colors = PALETTE[np.arange(k) % len(PALETTE)] if colors is None else colors
-    rec.log(path, rr.SeriesLines(names=list(names), colors=colors, widths=[width] * k), static=True)
+    if marker is None:
+        style = rr.SeriesLines(names=list(names), colors=colors, widths=[width] * k)
+    else:
+        style = rr.SeriesPoints(names=list(names), colors=colors, markers=[marker] * k, marker_sizes=[width] * k)
+    rec.log(path, style, static=True)
     rec.send_columns(path, indexes=time_columns(frames), columns=rr.Scalars.columns(scalars=values))
 
 
@@ -168,12 +200,19 @@ def send_layout(
     frames: np.ndarray,
     blocks: Sequence[str] | None = None,
     suffix: str = "",
-    width: float = 1.5,
+    prediction: str | None = None,
 ) -> None:
-    """A wire-format vector series (n, layout.size) as the plots of :func:`layout_series`."""
+    """A wire-format vector series (n, layout.size) as the plots of :func:`layout_series`; a
+    ``prediction`` mode (a key of :data:`PREDICTION_MARKERS`) draws it as that mode's markers in
+    the tint of the truth's colours."""
     assert values.shape == (len(frames), layout.size), (layout.name, values.shape, len(frames))
     for path, cols, names in layout_series(root, layout, blocks):
-        send_series(rec, path, values[:, cols], [n + suffix for n in names], frames, width)
+        colors = PALETTE[np.arange(len(cols)) % len(PALETTE)]
+        if prediction is None:
+            send_series(rec, path, values[:, cols], [n + suffix for n in names], frames, colors=colors)
+        else:
+            marker = PREDICTION_MARKERS[prediction]
+            send_series(rec, path, values[:, cols], [n + suffix for n in names], frames, 2.0, tint(colors), marker)
 
 
 # ---------------------------------------------------------------- the episode
@@ -191,7 +230,12 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeData, title: str, depth_cfg:
 
 
 def _log_outcome(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray) -> None:
-    send_series(rec, REWARD, ep.reward, ["reward"], frames)
+    # The success bonus is ~100x a step's reward: left out of the per-step plot so that its terms
+    # keep their scale (rewards.task_reward pays it on exactly the frames flagged next.success),
+    # counted in the return and named in the events. The done / success markers sit on the curve.
+    bonus = RewardConfig().w_success * ep.success.astype(np.float64)
+    per_step = ep.reward.astype(np.float64) - bonus
+    send_series(rec, REWARD, per_step, ["reward"], frames)
     send_series(rec, RETURN, np.cumsum(ep.reward.astype(np.float64)), ["return"], frames)
     events = []
     for path, flag, marker, color in ((DONE, ep.done, "diamond", (214, 39, 40)), (SUCCESS, ep.success, "circle", (44, 160, 44))):
@@ -199,12 +243,16 @@ def _log_outcome(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray) -
         rec.log(path, rr.SeriesPoints(names=name, markers=marker, marker_sizes=8.0, colors=color), static=True)
         at = frames[flag]
         if len(at):
-            rec.send_columns(path, indexes=time_columns(at), columns=rr.Scalars.columns(scalars=np.ones(len(at))))
+            rec.send_columns(path, indexes=time_columns(at), columns=rr.Scalars.columns(scalars=per_step[at]))
         events += [(int(f), name) for f in at]
     if events:
         events.sort()
         outcome = ep.meta.outcome or "?"
-        text = [f"frame {f}: {name} (outcome {outcome})" for f, name in events]
+        text = [
+            f"frame {f}: {name} (outcome {outcome})"
+            + (f", success bonus +{bonus[f]:g} in the return" if name == "success" else "")
+            for f, name in events
+        ]
         rec.send_columns(
             EVENTS,
             indexes=time_columns([f for f, _ in events]),
@@ -227,16 +275,25 @@ def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg
         ),
         static=True,
     )
+    kinds, labels = describe_obstacles(prims)
+    if labels:
+        rec.log(
+            LABELS,
+            rr.Points3D(
+                [lb.at for lb in labels], radii=0.005, colors=[LABEL_COLOR], labels=[lb.text for lb in labels], show_labels=True
+            ),
+            static=True,
+        )
     for path, kind in ((BOXES, "box"), (CYLINDERS, "cylinder")):
-        ps = [p for p in prims if p["kind"] == kind]
-        if not ps:
+        idx = [i for i, p in enumerate(prims) if p["kind"] == kind]
+        if not idx:
             continue
+        ps = [prims[i] for i in idx]
         quats = [rr.Quaternion(xyzw=primitive_quat(p)[[1, 2, 3, 0]]) for p in ps]
         common = dict(
             centers=[p["pos"] for p in ps],
             quaternions=quats,
-            colors=[(217, 115, 51)] * len(ps),
-            labels=[f"{kind} {i}" for i in range(len(ps))],
+            colors=[OBSTACLE_COLORS[kinds[i]] for i in idx],
             fill_mode="solid",
         )
         if kind == "box":
@@ -248,7 +305,9 @@ def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg
                 static=True,
             )
     rec.log(TRAJECTORY, rr.LineStrips3D([base_p], colors=[(66, 135, 245)], radii=0.01), static=True)
-    rec.log(TARGET_POINT, rr.Points3D.from_fields(radii=0.08, colors=[(51, 204, 77)], labels=["target"]), static=True)
+    rec.log(
+        TARGET_POINT, rr.Points3D.from_fields(radii=0.08, colors=[TARGET_COLOR], labels=["target"], show_labels=True), static=True
+    )
     rec.send_columns(TARGET_POINT, indexes=time_columns(frames), columns=rr.Points3D.columns(positions=target_w))
 
     kin = replay_kinematics(base_p, base_q, STATE.get(ep.state, "joint_pos").astype(np.float64))
@@ -286,6 +345,56 @@ def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg
         indexes=time_columns(frames[new]),
         columns=rr.Points3D.columns(positions=world[valid].astype(np.float32)).partition(valid.sum(1)),
     )
+
+
+#: Obstacle colours by what the obstacle is.
+OBSTACLE_COLORS = {"ceiling": (70, 120, 200), "bar": (225, 90, 30), "slit": (150, 95, 50), "wall": (150, 95, 50)}
+TARGET_COLOR = (25, 135, 60)
+LABEL_COLOR = (20, 20, 20)  # labels are drawn in their entity's colour: near-black reads on both themes
+WALL_TOP = 0.05  # a box whose underside is higher than this (m) is a ceiling, else a wall on the floor
+
+
+@dataclass(frozen=True)
+class ObstacleLabel:
+    text: str  # "ceiling 1.17 m", "bar 0.08 m", "slit 0.40 m", "wall"
+    at: tuple[float, float, float]  # where the label sits (world frame): beside, not inside, the obstacle
+
+
+def describe_obstacles(prims: list[dict]) -> tuple[list[str], list[ObstacleLabel]]:
+    """What each stored primitive is, from its geometry alone (imported or edited scenes get it
+    too): its kind (a key of :data:`OBSTACLE_COLORS`) and one label per obstacle: a ceiling by its
+    underside, a bar by its top, a pair of walls by the slit between them (along the walls)."""
+    kinds: list[str] = [""] * len(prims)
+    labels, walls = [], []
+    for i, p in enumerate(prims):
+        (x, y, z), size = p["pos"], p["size"]
+        if p["kind"] == "cylinder":  # radius size[0], axis horizontal
+            kinds[i] = "bar"
+            labels.append(ObstacleLabel(f"bar {z + size[0]:.2f} m", (x, y, z + size[0] + 0.15)))
+        elif z - size[2] > WALL_TOP:
+            kinds[i] = "ceiling"
+            labels.append(ObstacleLabel(f"ceiling {z - size[2]:.2f} m", (x, y, z - size[2] - 0.1)))
+        else:
+            walls.append(i)
+    while walls:
+        i = walls.pop(0)
+        a = prims[i]
+        normal = np.array([np.cos(a["yaw"]), np.sin(a["yaw"])])  # the box's local x: its thickness
+        for j in walls:
+            b = prims[j]
+            d = np.subtract(b["pos"][:2], a["pos"][:2])
+            if abs(np.sin(b["yaw"] - a["yaw"])) < 1e-3 and abs(d @ normal) < 1e-3:
+                gap = np.linalg.norm(d) - a["size"][1] - b["size"][1]
+                kinds[i] = kinds[j] = "slit"
+                # in the gap's middle, at shoulder height
+                mid = np.asarray(a["pos"][:2]) + d / np.linalg.norm(d) * (a["size"][1] + gap / 2)
+                labels.append(ObstacleLabel(f"slit {gap:.2f} m", (mid[0], mid[1], 1.3)))
+                walls.remove(j)
+                break
+        else:
+            kinds[i] = "wall"
+            labels.append(ObstacleLabel("wall", (a["pos"][0], a["pos"][1], 2 * a["size"][2] + 0.1)))
+    return kinds, labels
 
 
 def metadata_markdown(ep: EpisodeData, title: str, cfg: DepthConfig) -> str:
@@ -352,34 +461,52 @@ def _scene_record_text(ep: EpisodeData, prims: list[dict]) -> str:
 
 # ---------------------------------------------------------------- blueprint
 def scene_view(ep: EpisodeData) -> rrb.Spatial3DView:
-    """The 3D scene, seen from behind and above the start, looking along the path."""
+    """The 3D scene from behind the start, above the robot's head and to one side, looking at the
+    obstacles: the gap under a ceiling, a bar's height and a slit's width read in perspective
+    (from straight behind, a ceiling is a wall floating in the air)."""
     base = PRIVILEGED.get(ep.privileged, "base_pos_w").astype(np.float64)
     target = PRIVILEGED.get(ep.privileged, "target_w")[0].astype(np.float64)
-    mid = (base[0] + target) / 2
-    eye = base[0] - 1.6 * (target - base[0]) / max(np.linalg.norm(target[:2] - base[0, :2]), 1e-6)
-    eye[2] = 3.0
+    prims = primitives_from_privileged(ep.privileged[0])
+    start = base[0, :2]
+    look = np.mean([p["pos"][:2] for p in prims], 0) if prims else (start + target[:2]) / 2
+    along = target[:2] - start
+    along /= max(np.linalg.norm(along), 1e-6)
+    side = np.array([-along[1], along[0]])
+    eye = look - 3.4 * along + 2.0 * side
     return rrb.Spatial3DView(
-        origin=WORLD, name="scene", eye_controls=rrb.EyeControls3D(position=eye, look_target=[mid[0], mid[1], 0.3])
+        origin=WORLD,
+        name="scene",
+        eye_controls=rrb.EyeControls3D(position=[eye[0], eye[1], 2.3], look_target=[look[0], look[1], 0.6]),
     )
 
 
 def depth_view(path: str, name: str) -> rrb.Spatial2DView:
+    assert len(name) <= MAX_TITLE, f"view title {name!r} is cut off in the depth grid; details go in the guide"
     return rrb.Spatial2DView(origin=path, name=name)
+
+
+def legend(series: int) -> rrb.PlotLegend:
+    """Shown for a few series; hidden for one (the title names it) and beyond
+    :data:`LEGEND_MAX_SERIES` (it would cover the plot)."""
+    return rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=1 < series <= LEGEND_MAX_SERIES)
 
 
 def plot_views(
     root: str, layout: Layout, block: str, label: str = "", extra: Callable[[str], list[str]] | None = None
 ) -> list[rrb.TimeSeriesView]:
     """One time-series view per plot of a block (per joint group for joint blocks), titled
-    ``label [group]``; ``extra(path)`` names more entities to draw in the same view."""
+    ``label [group]``; ``extra(path)`` names more entities to draw in the same view (predictions
+    of the same series)."""
     views = []
-    for path, _, _ in layout_series(root, layout, [block]):
+    for path, _, names in layout_series(root, layout, [block]):
         group = path.removeprefix(f"{root}/{block}").strip("/")
+        more = extra(path) if extra else []
         views.append(
             rrb.TimeSeriesView(
                 origin="/",
-                contents=[f"/{path}", *(f"/{p}" for p in (extra(path) if extra else []))],
+                contents=[f"/{path}", *(f"/{p}" for p in more)],
                 name=f"{label or block} {group}".strip(),
+                plot_legend=legend(len(names) * (1 + len(more))),
             )
         )
     return views
@@ -403,12 +530,28 @@ def episode_tabs(
         tab(
             "episode",
             [
-                rrb.TimeSeriesView(origin="/", contents=[f"/{REWARD}", f"/{DONE}", f"/{SUCCESS}"], name="reward, done, success"),
-                rrb.TimeSeriesView(origin=f"/{RETURN}", name="return"),
+                rrb.TimeSeriesView(
+                    origin="/",
+                    contents=[f"/{REWARD}", f"/{DONE}", f"/{SUCCESS}"],
+                    name="reward per step (success bonus: in the return), done, success",
+                    plot_legend=legend(3),
+                ),
+                rrb.TimeSeriesView(origin=f"/{RETURN}", name="return (success bonus included)", plot_legend=legend(1)),
                 rrb.TextLogView(origin=f"/{EVENTS}", name="events"),
             ],
         ),
     ]
+
+
+def frame_range(first: int, last: int) -> rrb.components.AbsoluteTimeRange:
+    """Frames [first, last] on the ``time`` timeline (nanoseconds at the control rate)."""
+    ns = 1_000_000_000 // CONTROL_HZ
+    return rrb.components.AbsoluteTimeRange(min=first * ns, max=last * ns)
+
+
+#: How the viewer opens: following the recording to its last frame, where every panel holds data
+#: (predictions hold their last value; see dwmp_models.inspect).
+OPEN_PLAY_STATE = "following"
 
 
 def episode_blueprint(
@@ -418,10 +561,12 @@ def episode_blueprint(
     tabs_more: dict[str, list[rrb.View]] | None = None,
     last_tabs: Sequence[rrb.Container] = (),
     metadata_tab: bool = False,
+    highlight: tuple[int, int] | None = None,
 ) -> rrb.Blueprint:
     """3D scene above the depth views on the left, tabs of plots on the right (joint positions
     open). Without a ``depth_panel`` the stored depth sits beside the metadata, else
-    ``metadata_tab`` puts it in a tab; ``tabs_extra`` / ``tabs_more`` go to :func:`episode_tabs`."""
+    ``metadata_tab`` puts it in a tab; ``tabs_extra`` / ``tabs_more`` go to :func:`episode_tabs`;
+    ``highlight`` (first, last frame) is selected on the time panel (e.g. the open-loop window)."""
     meta = rrb.TextDocumentView(origin=f"/{METADATA}", name="metadata")
     if depth_panel is None:
         depth_panel = rrb.Horizontal(depth_view(DEPTH_TRUTH, "depth (stored)"), meta)
@@ -432,7 +577,12 @@ def episode_blueprint(
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline=TIME),
+        rrb.TimePanel(
+            timeline=TIME,
+            state="collapsed",
+            play_state=OPEN_PLAY_STATE,
+            time_selection=None if highlight is None else frame_range(*highlight),
+        ),
         auto_views=False,
         auto_layout=False,
     )

@@ -19,15 +19,19 @@ the wire format's units):
 | ``prediction/error/joint_pos``          | mean abs error of the rolling joint positions per joint group (rad) |
 | ``prediction/error/{depth_mse,prop_mse}/<mode>`` | per-frame MSE of each mode (depth per pixel in units of |
 |                                         | the far clip; proprioception normalised, as ``dwmp eval-wm``) |
-| ``imagination_error/depth/{model,copy_last}`` | error vs horizon k = 1..horizon (static BarCharts, |
-| ``imagination_error/proprio/model``     | abscissa k): depth MSE of the model beside copying the last |
-|                                         | observed frame, and the proprioception MSE                  |
-| ``model/metadata``                      | checkpoint, model, the numbers of the bar charts (markdown) |
+| ``imagination_error/depth``             | error vs horizon k = 1..horizon (static image of a plot):  |
+|                                         | depth MSE of the model beside copying the last observed    |
+|                                         | frame                                                      |
+| ``imagination_error/proprio``           | the same for the proprioception MSE                        |
+| ``model/metadata``                      | checkpoint, model, what each panel shows, the numbers of   |
+|                                         | the error-vs-horizon plots (markdown)                      |
 
-Error vs horizon is a static bar chart over k rather than scalars on a second ``horizon``
-timeline: Rerun plots against the one active timeline, so such a plot would stay empty while the
-user scrubs frames; the bar chart is readable at once and costs nothing to draw. Imagination
-entities start after the context (the open-loop ones are cleared after their last frame).
+Error vs horizon is a static image of a matplotlib plot rather than scalars on a second
+``horizon`` timeline or a bar chart: Rerun plots against the one active timeline, so such a plot
+would stay empty while the user scrubs frames, and its bar charts name their series by entity
+path. Imagination entities start after the context; the open-loop ones hold their last frame
+after the window (the panel's title names the window), so that the viewer, which opens at the
+last frame, shows every panel (:func:`panels_markdown` says so in the recording).
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ RECON, OPENLOOP, ROLLING = "depth/reconstruction", "depth/openloop", "depth/roll
 ERROR = "depth/error"
 PRED = "prediction"
 HORIZON, MODEL_META = "imagination_error", "model/metadata"
+HORIZON_DEPTH, HORIZON_PROP = f"{HORIZON}/depth", f"{HORIZON}/proprio"
 MODES = ("reconstruction", "openloop", "rolling")
 ERROR_RANGE_MM = (0.0, 1000.0)
 MODE_COLORS = np.array([[127, 127, 127], [31, 119, 180], [214, 39, 40]], np.uint8)
@@ -155,15 +160,12 @@ def log_imagination(rec: rr.RecordingStream, ep: EpisodeData, im, norm) -> None:
         if mode != "reconstruction":
             state, target = _split_prop(norm.prop_to_raw(prop))
             k = f" ({mode}, k={im.horizon})" if mode == "rolling" else f" (open-loop from {im.context})"
-            width = 1.0 if mode == "rolling" else 2.5
-            rre.send_layout(rec, f"{PRED}/{mode}", STATE, state, fr, suffix=k, width=width)
-            rre.send_layout(rec, f"{PRED}/{mode}", TARGET, target, fr, suffix=k, width=width)
+            rre.send_layout(rec, f"{PRED}/{mode}", STATE, state, fr, suffix=k, prediction=mode)
+            rre.send_layout(rec, f"{PRED}/{mode}", TARGET, target, fr, suffix=k, prediction=mode)
     if not im.can_imagine:
         return
-    end = im.openloop_frames[-1] + 1
-    if end < T:  # the open-loop views go blank after their last frame
-        for path in (OPENLOOP, f"{ERROR}/openloop"):
-            rec.send_columns(path, indexes=rre.time_columns([end]), columns=rr.Clear.columns(is_recursive=[False]))
+    # The open-loop views hold their last frame after the window (their title names the window), so
+    # that from the first rolling prediction on every depth panel has a picture.
     fr = im.rolling_frames
     err = np.abs(STATE.get(ep.state[fr], "joint_pos") - STATE.get(_split_prop(norm.prop_to_raw(im.rolling_prop))[0], "joint_pos"))
     rre.send_series(
@@ -187,23 +189,32 @@ def _group_cols(group: str) -> list[int]:
 
 
 def log_horizon_error(rec: rr.RecordingStream, im) -> None:
-    """Error vs horizon k as static bar charts: the model's depth MSE beside copying the last
-    observed frame (bars side by side at each k), and the proprioception MSE."""
-    k = np.arange(1, im.horizon + 1, dtype=np.float64)
-    half = np.full(im.horizon, 0.4)
-    rec.log(
-        f"{HORIZON}/depth/model", rr.BarChart(im.depth_mse_k, abscissa=k - 0.2, widths=half, color=MODE_COLORS[2]), static=True
-    )
-    rec.log(
-        f"{HORIZON}/depth/copy_last",
-        rr.BarChart(im.copy_last_mse_k, abscissa=k + 0.2, widths=half, color=MODE_COLORS[0]),
-        static=True,
-    )
-    rec.log(
-        f"{HORIZON}/proprio/model",
-        rr.BarChart(im.prop_mse_k, abscissa=k, widths=np.full(im.horizon, 0.8), color=MODE_COLORS[1]),
-        static=True,
-    )
+    """Error vs horizon k as static plots (PNG, drawn once): Rerun plots against the active
+    timeline only, and its bar charts name their series by entity path."""
+    k = np.arange(1, im.horizon + 1)
+    depth = [("model", im.depth_mse_k, MODE_COLORS[2]), ("copy last frame", im.copy_last_mse_k, MODE_COLORS[0])]
+    rec.log(HORIZON_DEPTH, rr.Image(_plot_vs_k(k, depth, "depth MSE (far clip = 1)")), static=True)
+    prop = [("model", im.prop_mse_k, MODE_COLORS[1])]
+    rec.log(HORIZON_PROP, rr.Image(_plot_vs_k(k, prop, "proprio MSE (normalised)")), static=True)
+
+
+def _plot_vs_k(k: np.ndarray, curves: list[tuple[str, np.ndarray, np.ndarray]], ylabel: str) -> np.ndarray:
+    """A small line plot vs horizon k as an RGB array."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.0, 2.6), dpi=100)
+    ax = fig.add_axes((0.19, 0.2, 0.77, 0.75))  # fixed margins: a constrained layout costs ~0.2 s per plot
+    for name, values, color in curves:
+        ax.plot(k, values, marker="o", markersize=3, color=color / 255.0, label=name)
+    ax.set_xlabel("horizon k (steps of 20 ms)")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def _summary(im, ck: dict, checkpoint) -> dict:
@@ -234,6 +245,7 @@ def model_markdown(summary: dict, im) -> str:
         "|---|---|",
         *[f"| {k} | {summary[k]} |" for k in ("checkpoint", "model", "step", "trained_on", "context", "horizon")],
     ]
+    lines += ["", panels_markdown(im)]
     if not im.can_imagine:
         return "\n".join([*lines, "", "This model has no temporal prior: only the reconstruction is shown."])
     lines += [
@@ -249,38 +261,89 @@ def model_markdown(summary: dict, im) -> str:
 
 
 # ---------------------------------------------------------------- blueprint
-def model_blueprint(ep: EpisodeData, im) -> rrb.Blueprint:
-    """The raw layout with the depth views side by side (truth, reconstruction, open-loop,
-    rolling; their errors below) and the predictions drawn into the proprioception plots."""
-    v = rre.depth_view
-    top = [v(rre.DEPTH_TRUTH, "truth"), v(RECON, "posterior reconstruction")]
-    bottom = [
-        rrb.TextDocumentView(origin=f"/{rre.METADATA}", name="metadata"),
-        v(f"{ERROR}/reconstruction", "|error| reconstruction"),
+def panel_titles(im) -> dict[str, str]:
+    """Depth-grid entity -> its (short) title; :func:`panels_markdown` says what each shows."""
+    titles = {rre.DEPTH_TRUTH: "truth", RECON: "posterior", f"{ERROR}/reconstruction": "err posterior"}
+    if im.can_imagine:
+        c, k = im.context, im.horizon
+        titles |= {
+            OPENLOOP: f"open-loop {c}-{c + k - 1}",
+            ROLLING: f"rolling k={k}",
+            HORIZON_DEPTH: "MSE vs k",
+            f"{ERROR}/openloop": "err open-loop",
+            f"{ERROR}/rolling": "err rolling",
+        }
+    return titles
+
+
+def panels_markdown(im) -> str:
+    """What each panel shows, in full (the titles are short so that they fit)."""
+    lines = [
+        "## The panels",
+        "",
+        "- **truth**: the stored depth frame (held between 10 Hz camera frames).",
+        "- **posterior**: the posterior state decoded at every frame (what the model sees now).",
+        "- **err posterior / err open-loop / err rolling**: |prediction - truth| in mm, 0 .. 1 m.",
     ]
     if im.can_imagine:
         c, k = im.context, im.horizon
-        top += [v(OPENLOOP, f"open-loop (frames {c}..{c + k - 1})"), v(ROLLING, f"rolling: predicted {k} steps earlier")]
-        bottom[0] = rrb.BarChartView(
-            origin=f"/{HORIZON}/depth", name="depth MSE vs horizon k: model | copy last", plot_legend=rrb.Corner2D.LeftTop
-        )
-        bottom += [v(f"{ERROR}/openloop", "|error| open-loop"), v(f"{ERROR}/rolling", "|error| rolling")]
+        lines += [
+            f"- **open-loop {c}-{c + k - 1}**: the posterior over frames 0..{c - 1}, then the prior alone for "
+            f"{k} steps (frames {c}..{c + k - 1}); after frame {c + k - 1} the panel holds that last prediction.",
+            f"- **rolling k={k}**: at frame t, the prediction made {k} steps earlier (from frame t-{k}); "
+            f"blank before frame {c + k - 1}, the first frame with {c} frames of context behind its start.",
+            "- **MSE vs k**: depth error vs horizon over evenly spaced starts, the model beside copying the "
+            "last observed frame (numbers below). Per-frame errors: the *model errors* tab.",
+            f"- The time panel selects the open-loop window (frames {c}..{c + k - 1}); the viewer opens at "
+            "the last frame, where every panel holds a picture.",
+        ]
+    lines += [
+        "",
+        "In the plots, **lines are the truth and markers the predictions** (crosses: rolling, circles: "
+        "open-loop), in a lighter tint of the truth's colour. A plot with more than "
+        f"{rre.LEGEND_MAX_SERIES} series (or one, named by its title) hides its legend: hover a curve for its name.",
+    ]
+    return "\n".join(lines)
+
+
+def model_blueprint(ep: EpisodeData, im) -> rrb.Blueprint:
+    """The raw layout with the depth views side by side (truth, reconstruction, open-loop,
+    rolling; their errors below) and the predictions drawn into the proprioception plots."""
+    titles = panel_titles(im)
+
+    def v(path: str) -> rrb.Spatial2DView:
+        return rre.depth_view(path, titles[path])
+
+    top = [v(rre.DEPTH_TRUTH), v(RECON)]
+    bottom = [rrb.TextDocumentView(origin=f"/{rre.METADATA}", name="metadata"), v(f"{ERROR}/reconstruction")]
+    if im.can_imagine:
+        top += [v(OPENLOOP), v(ROLLING)]
+        bottom[0] = v(HORIZON_DEPTH)
+        bottom += [v(f"{ERROR}/openloop"), v(f"{ERROR}/rolling")]
     grid = rrb.Grid(*top, *bottom, grid_columns=len(top))
 
     def predicted(path: str) -> list[str]:
         rel = path.removeprefix(f"{rre.PROPRIO}/")
         return [f"{PRED}/rolling/{rel}", f"{PRED}/openloop/{rel}"] if im.can_imagine else []
 
+    modes = len(MODES) if im.can_imagine else 1
     errors = [
-        rrb.TimeSeriesView(origin=f"/{PRED}/error/depth_mse", name="depth MSE per frame"),
-        rrb.TimeSeriesView(origin=f"/{PRED}/error/prop_mse", name="proprio MSE per frame (normalised)"),
+        rrb.TimeSeriesView(origin=f"/{PRED}/error/depth_mse", name="depth MSE per frame", plot_legend=rre.legend(modes)),
+        rrb.TimeSeriesView(
+            origin=f"/{PRED}/error/prop_mse", name="proprio MSE per frame (normalised)", plot_legend=rre.legend(modes)
+        ),
     ]
-    more = (
-        {"joint positions": [rrb.TimeSeriesView(origin=f"/{PRED}/error/joint_pos", name="|q error| per group")]}
-        if im.can_imagine
-        else {}
-    )
+    more = {}
     if im.can_imagine:
-        errors.append(rrb.BarChartView(origin=f"/{HORIZON}/proprio", name="proprio MSE vs horizon k (normalised)"))
+        groups = len(JOINT_GROUPS)
+        more = {
+            "joint positions": [
+                rrb.TimeSeriesView(origin=f"/{PRED}/error/joint_pos", name="|q error| per group", plot_legend=rre.legend(groups))
+            ]
+        }
+        errors.append(rrb.Spatial2DView(origin=f"/{HORIZON_PROP}", name="proprio MSE vs horizon k"))
     first = [rrb.Vertical(*errors, rrb.TextDocumentView(origin=f"/{MODEL_META}", name="model"), name="model errors")]
-    return rre.episode_blueprint(ep, depth_panel=grid, tabs_extra=predicted, tabs_more=more, last_tabs=first, metadata_tab=True)
+    highlight = (im.context, im.context + im.horizon - 1) if im.can_imagine else None
+    return rre.episode_blueprint(
+        ep, depth_panel=grid, tabs_extra=predicted, tabs_more=more, last_tabs=first, metadata_tab=True, highlight=highlight
+    )

@@ -3,6 +3,7 @@ an episode, the web viewer, and the refusals (one line, exit 2, nothing written)
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -107,6 +108,58 @@ def blueprint_views(path: Path) -> dict[str, str | None]:
     return out
 
 
+def blueprint_records(path: Path) -> dict[str, dict]:
+    """Blueprint entity path -> its components (first row), the recording's blueprint store."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    (bp,) = reader.blueprints()
+    out: dict[str, dict] = defaultdict(dict)
+    for c in reader.stream(store=bp).to_chunks():
+        rb = c.to_record_batch()
+        out[c.entity_path].update({n: rb.column(n).to_pylist()[0] for n in rb.schema.names if ":" in n})
+    return out
+
+
+def blueprint_plots(path: Path) -> list[dict]:
+    """Every view: its title, class, origin, content queries and legend visibility (None: no legend)."""
+    rec = blueprint_records(path)
+    views = []
+    for ent, comps in rec.items():
+        if "ViewBlueprint:class_identifier" not in comps:
+            continue
+        legend = rec.get(f"{ent}/PlotLegend", {}).get("PlotLegend:visible")
+        views.append(
+            dict(
+                name=comps["ViewBlueprint:display_name"][0],
+                kind=comps["ViewBlueprint:class_identifier"][0],
+                origin=comps["ViewBlueprint:space_origin"][0],
+                contents=rec.get(f"{ent}/ViewContents", {}).get("ViewContents:query", ["$origin/**"]),
+                legend=None if legend is None else legend[0],
+            )
+        )
+    return views
+
+
+def series_names(ent: dict[str, list], path: str) -> list[str]:
+    for column in ("SeriesLines:names", "SeriesPoints:names"):
+        with contextlib.suppress(KeyError):
+            return static_value(ent[path], column)
+    return []
+
+
+def in_view(view: dict, path: str) -> bool:
+    """Whether a view's content queries include an entity (exact paths and ``$origin/**``)."""
+    origin = view["origin"].rstrip("/")
+    for q in view["contents"]:
+        q = q.replace("$origin", origin)
+        if q.endswith("/**") and f"/{path}/".startswith(q[:-3].rstrip("/") + "/"):
+            return True
+        if q == "/" + path:
+            return True
+    return False
+
+
 def verify(path: Path) -> None:
     r = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -194,9 +247,8 @@ def test_model_recording(tiny_dataset, runs, tmp_path):
         f"{mi.PRED}/error/joint_pos",
         *(f"{mi.PRED}/error/{q}/{m}" for q in ("depth_mse", "prop_mse") for m in mi.MODES),
         *(f"{mi.PRED}/{m}/joint_pos/{g}" for m in ("rolling", "openloop") for g in JOINT_GROUPS),
-        f"{mi.HORIZON}/depth/model",
-        f"{mi.HORIZON}/depth/copy_last",
-        f"{mi.HORIZON}/proprio/model",
+        mi.HORIZON_DEPTH,
+        mi.HORIZON_PROP,
         mi.MODEL_META,
     }
     assert RAW_ENTITIES | model <= set(ent), (RAW_ENTITIES | model) - set(ent)
@@ -213,23 +265,127 @@ def test_model_recording(tiny_dataset, runs, tmp_path):
         if "openloop" in path or "rolling" in path or path == f"{mi.PRED}/error/joint_pos":
             frames = [f for c in ent[path] if not c.is_static for f in c.to_record_batch().column("frame").to_pylist()]
             assert min(frames) >= CONTEXT, path
-    cleared, _ = temporal(ent[mi.OPENLOOP], "Clear:is_recursive")
-    assert cleared.tolist() == [CONTEXT + HORIZON]  # the open-loop view goes blank after its span
     # The blueprint lays the depth modes out side by side and opens on the joint positions.
     views = blueprint_views(out)
-    for origin in (rre.DEPTH_TRUTH, mi.RECON, mi.OPENLOOP, mi.ROLLING, f"{mi.ERROR}/rolling", f"/{mi.HORIZON}/depth", rre.WORLD):
+    for origin in (rre.DEPTH_TRUTH, mi.RECON, mi.OPENLOOP, mi.ROLLING, f"{mi.ERROR}/rolling", mi.HORIZON_DEPTH, rre.WORLD):
         assert origin in views.values(), (origin, views)
     assert {"joint positions", "model errors", "metadata"} <= set(views)
-    # The error-vs-horizon bars are the model's k-step errors, one per k = 1..horizon.
+    # The error-vs-horizon plots are images; their numbers, the model's k-step errors for
+    # k = 1..horizon, are in the model's document.
     model, norm, _ = load_world_model(runs / "dwmp")
     im = imagine_episode(model, episode_batch(ep, norm), CONTEXT, HORIZON)
-    for path, want in (
-        ("depth/model", im.depth_mse_k),
-        ("depth/copy_last", im.copy_last_mse_k),
-        ("proprio/model", im.prop_mse_k),
-    ):
-        bars = static_value(ent[f"{mi.HORIZON}/{path}"], "BarChart:values")[0]
-        assert bars["shape"] == [HORIZON] and np.allclose(bars["buffer"], want, rtol=1e-4), path
+    for path in (mi.HORIZON_DEPTH, mi.HORIZON_PROP):
+        (fmt,) = static_value(ent[path], "Image:format")
+        assert fmt["width"] > 200 and fmt["height"] > 150, (path, fmt)
+    doc = static_value(ent[mi.MODEL_META], "TextDocument:text")[0]
+    rows = [line for line in doc.splitlines() if re.match(r"\| \d+ \|", line)]
+    table = np.array([[float(x) for x in r.strip("|").split("|")] for r in rows])
+    assert table.shape == (HORIZON, 4) and np.array_equal(table[:, 0], np.arange(1, HORIZON + 1))
+    for col, want, decimals in ((1, im.depth_mse_k, 5), (2, im.copy_last_mse_k, 5), (3, im.prop_mse_k, 4)):
+        assert np.allclose(table[:, col], want, atol=0.6 * 10**-decimals), col
+
+
+def _latest_at(chunks: list, frame: int) -> bool:
+    """Whether an entity shows something at ``frame``: data logged at or before it, not cleared since."""
+    logged, cleared = [], []
+    for c in chunks:
+        if c.is_static:
+            continue
+        rb = c.to_record_batch()
+        (cleared if "Clear:is_recursive" in rb.schema.names else logged).extend(rb.column("frame").to_pylist())
+    last = max((f for f in logged if f <= frame), default=None)
+    return last is not None and not any(last < f <= frame for f in cleared)
+
+
+def test_first_glance(tiny_dataset, runs, tmp_path):
+    """What the viewer shows on opening (issue 15): every depth and prediction panel has data at the
+    frame it opens on, titles fit, legends do not cover the plots, series carry readable names,
+    truth and prediction differ in colour and style, obstacles are labelled by kind."""
+    out = tmp_path / "glance.rrd"
+    args = ("--dataset", tiny_dataset, "--episode", EPISODE, "--checkpoint", runs / "dwmp")
+    code, text = invoke(*args, "--context", CONTEXT, "--horizon", HORIZON, "--save", out)
+    assert code == 0, text
+    ent = read_rrd(out)
+    T = len(read_dataset_episode(tiny_dataset, EPISODE))
+    bp = blueprint_records(out)
+    # It opens following the recording to its end, with the open-loop window selected ...
+    assert bp["/time_panel"]["TimePanelBlueprint:play_state"] == [3]  # following (Rerun's PlayState enum)
+    ns = 1_000_000_000 // 50
+    window = bp["/time_panel"]["TimePanelBlueprint:time_selection"][0]
+    assert (window["min"], window["max"]) == (CONTEXT * ns, (CONTEXT + HORIZON - 1) * ns)
+    # ... where every depth and prediction panel holds a picture.
+    views = blueprint_plots(out)
+    grid = [v for v in views if v["kind"] == "2D" and v["origin"].lstrip("/").startswith(("depth/", mi.HORIZON_DEPTH))]
+    assert {v["origin"].lstrip("/") for v in grid} == {
+        rre.DEPTH_TRUTH,
+        mi.RECON,
+        mi.OPENLOOP,
+        mi.ROLLING,
+        mi.HORIZON_DEPTH,
+        *(f"{mi.ERROR}/{m}" for m in mi.MODES),
+    }
+    for v in grid:
+        path = v["origin"].lstrip("/")
+        if path == mi.HORIZON_DEPTH:  # a static image: there at every frame
+            assert static_value(ent[path], "Image:buffer")
+        else:
+            assert _latest_at(ent[path], T - 1), f"{v['name']} is blank at the opening frame"
+        assert len(v["name"]) <= rre.MAX_TITLE, v["name"]
+    for mode in ("rolling", "openloop"):
+        assert _latest_at(ent[f"{mi.PRED}/{mode}/joint_pos/left_leg"], T - 1), mode
+    # Legends: shown for a few series, hidden where they would cover the curves.
+    for v in views:
+        if v["kind"] != "TimeSeries":
+            continue
+        n = sum(len(series_names(ent, p)) for p in ent if in_view(v, p))
+        assert n > 0, v["name"]
+        assert v["legend"] == (1 < n <= rre.LEGEND_MAX_SERIES), (v["name"], n, v["legend"])
+    # Series are named in words, never by entity path, and no bar chart names its series by path.
+    for path in ent:
+        for name in series_names(ent, path):
+            assert "/" not in name, name
+            assert not name.startswith(("prediction", "proprio", "imagination", "episode")), name
+        assert not any("BarChart:values" in c.to_record_batch().schema.names for c in ent[path]), path
+    # Truth is lines, predictions markers, in distinct colours.
+    truth = ent["proprio/joint_pos/left_leg"]
+    truth_colors = {tuple(np.atleast_1d(c)) for c in static_value(truth, "SeriesLines:colors")}
+    for mode in rre.PREDICTION_MARKERS:
+        pred = ent[f"{mi.PRED}/{mode}/joint_pos/left_leg"]
+        colors = {tuple(np.atleast_1d(c)) for c in static_value(pred, "SeriesPoints:colors")}
+        assert colors and not colors & truth_colors, mode
+        assert len(static_value(pred, "SeriesPoints:markers")) == len(JOINT_GROUPS["left_leg"])
+    # The reward plot keeps the per-step scale: the success bonus is not in it.
+    ep = read_dataset_episode(tiny_dataset, EPISODE)
+    _, reward = temporal(ent[rre.REWARD], "Scalars:scalars")
+    assert np.abs(np.ravel(reward)).max() < 5.0 and ep.reward.max() >= 10.0 * ep.success.any()
+    _, ret = temporal(ent[rre.RETURN], "Scalars:scalars")
+    assert np.ravel(ret)[-1] == pytest.approx(float(ep.reward.astype(np.float64).sum()), rel=1e-6)
+    # Obstacles are labelled by what they are, and the model's document says what each panel shows.
+    labels = static_value(ent[rre.LABELS], "Points3D:labels")
+    assert labels and all(re.fullmatch(r"(ceiling|bar|slit) \d\.\d\d m|wall", lb) for lb in labels), labels
+    doc = static_value(ent[mi.MODEL_META], "TextDocument:text")[0]
+    assert "## The panels" in doc and f"open-loop {CONTEXT}-{CONTEXT + HORIZON - 1}" in doc
+
+
+def test_obstacle_labels_follow_the_scene_generator():
+    """Labels read from the stored geometry agree with the generator's own parameters."""
+    from dwmp_data.sim.scenes import make_scene
+
+    for family in ("ceil", "bar", "narrow", "mceilbar"):
+        for split in ("seen", "unseen"):
+            scene = make_scene(family, split, 5, 0.3)
+            prims = [p for c in scene.components for p in c.primitives()]
+            kinds, labels = rre.describe_obstacles(prims)
+            want = {
+                "ceil": lambda p: f"ceiling {p['underside']:.2f} m",
+                "bar": lambda p: f"bar {p['axis_z'] + p['radius']:.2f} m",
+                "narrow": lambda p: f"slit {p['slit']:.2f} m",
+            }
+            assert sorted(lb.text for lb in labels) == sorted(want[c.kind](c.params) for c in scene.components)
+            assert len(kinds) == len(prims) and "" not in kinds
+    # A lone wall (no partner) is a wall.
+    wall = {"kind": "box", "pos": [1.0, 0.0, 0.75], "size": [0.06, 0.5, 0.75], "yaw": 0.0}
+    assert [lb.text for lb in rre.describe_obstacles([wall])[1]] == ["wall"]
 
 
 @pytest.mark.parametrize("kind", ["dwmp", "dreamer"])
