@@ -325,6 +325,7 @@ def _log_scene(rec: rr.RecordingStream, ep: EpisodeData, frames: np.ndarray, cfg
         PINHOLE,
         rr.Pinhole(
             focal_length=list(cfg.focal_px),
+            principal_point=[cfg.camera.cx + 0.5, cfg.camera.cy + 0.5],  # Rerun: from the pixel corner
             width=cfg.width,
             height=cfg.height,
             camera_xyz=rr.ViewCoordinates.RUB,
@@ -411,7 +412,10 @@ def metadata_markdown(ep: EpisodeData, title: str, cfg: DepthConfig) -> str:
         ("exploration level", m.exploration),
         ("obstacle contact steps", m.contact_steps),
         ("plan index", m.plan_index),
-        ("depth", f"{cfg.height}x{cfg.width} uint16 mm, far {cfg.far} m, fov {cfg.fov_deg} deg"),
+        (
+            "depth",
+            f"{cfg.height}x{cfg.width} uint16 mm, far {cfg.far} m, fov {'x'.join(f'{a:.0f}' for a in cfg.camera.fov_deg)} deg",
+        ),
         ("wire format", wire_signature((cfg.height, cfg.width))),
     ]
     lines = [f"# {title}", "", "| field | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in rows], "", "## Scene"]

@@ -9,12 +9,12 @@ latency. The camera renders at ``rate_hz`` and the frame is held between updates
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
+from dwmp_data.camera import Pinhole
 from dwmp_data.errors import UsageError
 from dwmp_data.sim.robot import WORLD_GROUP
 from dwmp_data.spec import CONTROL_HZ, DEPTH_FAR, DEPTH_SHAPE
@@ -34,10 +34,13 @@ class DepthNoise:
 class DepthConfig:
     height: int = DEPTH_SHAPE[0]
     width: int = DEPTH_SHAPE[1]
-    fov_deg: float = 90.0  # horizontal and vertical (square pixels)
+    fov_deg: float = 90.0  # horizontal and vertical (square pixels for a square image)
     far: float = DEPTH_FAR
     rate_hz: float = 10.0
     noise: DepthNoise = DepthNoise()
+    #: Explicit intrinsics (e.g. a real D435's, to render what it would see); None: ``fov_deg``
+    #: through the image centre. Its size must be (width, height).
+    intrinsics: Pinhole | None = None
 
     def __post_init__(self):
         if self.height < 4 or self.width < 4:
@@ -46,6 +49,17 @@ class DepthConfig:
             raise UsageError(f"fov_deg must be in [10, 170), got {self.fov_deg}")
         if CONTROL_HZ % self.rate_hz:
             raise UsageError(f"depth rate {self.rate_hz} Hz must divide the {CONTROL_HZ} Hz control rate")
+        if self.intrinsics is not None and (self.intrinsics.width, self.intrinsics.height) != (self.width, self.height):
+            raise UsageError(
+                f"intrinsics are for {self.intrinsics.width}x{self.intrinsics.height}, the image is {self.width}x{self.height}"
+            )
+
+    @property
+    def camera(self) -> Pinhole:
+        """The camera this config renders (see dwmp_data.camera)."""
+        if self.intrinsics is not None:
+            return self.intrinsics
+        return Pinhole.centred(self.width, self.height, self.fov_deg, self.fov_deg)
 
     @property
     def every(self) -> int:
@@ -54,9 +68,8 @@ class DepthConfig:
 
     @property
     def focal_px(self) -> tuple[float, float]:
-        """Pinhole focal lengths (fx, fy) in pixels; the principal point is the image centre."""
-        t = math.tan(math.radians(self.fov_deg) / 2)
-        return self.width / 2 / t, self.height / 2 / t
+        """Pinhole focal lengths (fx, fy) in pixels."""
+        return self.camera.fx, self.camera.fy
 
 
 class DepthCamera:
@@ -104,13 +117,10 @@ class DepthCamera:
 
 
 def pixel_rays(cfg: DepthConfig) -> np.ndarray:
-    """(H*W, 3) directions through the pixel centres in the camera frame (x right, y up, looking
-    along -z; row 0 is the top of the image), scaled to z = -1: z-depth d maps pixel i to d * ray i."""
-    f = 1.0 / math.tan(math.radians(cfg.fov_deg) / 2)
-    u = (np.arange(cfg.width) + 0.5) / cfg.width * 2 - 1
-    v = (np.arange(cfg.height) + 0.5) / cfg.height * 2 - 1
-    uu, vv = np.meshgrid(u / f, -v / f)
-    return np.stack([uu, vv, -np.ones_like(uu)], -1).reshape(-1, 3)
+    """(H*W, 3) directions through the pixel centres in the MuJoCo camera frame (x right, y up,
+    looking along -z; row 0 is the top of the image), scaled to z = -1: z-depth d maps pixel i to
+    d * ray i. The optical frame of :meth:`Pinhole.rays` with y and z flipped."""
+    return cfg.camera.rays() * np.array([1.0, -1.0, -1.0])
 
 
 def apply_noise(depth: np.ndarray, noise: DepthNoise, far: float, rng: np.random.Generator) -> np.ndarray:
