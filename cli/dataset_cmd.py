@@ -68,6 +68,9 @@ def info_command(
     )
     if ct is not None:
         out.print(ct)
+    st = substitutions_table(info["substitutions"])
+    if st is not None:
+        out.print(st)
     ft = Table(title="features")
     for c in ("feature", "dtype", "shape"):
         ft.add_column(c)
@@ -76,6 +79,19 @@ def info_command(
     out.print(ft)
     if hash_:
         out.print(f"content hash {info['content_hash']}")
+
+
+def substitutions_table(subs: dict[str, dict[str, int]]) -> Table | None:
+    """Imported episodes' slots that another source filled (import-mcap records each); None if none."""
+    if not subs:
+        return None
+    t = Table(title="substitutions in imported episodes", caption="slot filled from another source than its own signal")
+    for c in ("slot", "filled from", "episodes"):
+        t.add_column(c, justify="right" if c == "episodes" else "left")
+    for slot, sources in subs.items():
+        for source, n in sorted(sources.items()):
+            t.add_row(slot, source, str(n))
+    return t
 
 
 def _episode(path: Path, episode: int, as_json: bool) -> None:
@@ -89,6 +105,13 @@ def _episode(path: Path, episode: int, as_json: bool) -> None:
         f"policy {row.get('policy_id')} ({row.get('phase')}), exploration {row.get('exploration')}",
         highlight=False,
     )
+    rec = row.get("import")
+    if rec is not None:
+        found = ", ".join(f"{r} {t[0] if isinstance(t, list) else t}" for r, t in rec["map"]["topics"].items() if t)
+        out.print(f"imported from topics: {found}", highlight=False)
+        st = substitutions_table({k: {v: 1} for k, v in rec.get("substitutions", {}).items()})
+        if st is not None:
+            out.print(st)
     if row["contacts"] is None:
         out.print("contacts: not recorded (dataset written before dwmp recorded them)")
         return

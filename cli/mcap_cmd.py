@@ -21,7 +21,11 @@ from dwmp_data.spec import CONTROL_HZ
 def import_mcap_command(
     logs: list[Path] = typer.Argument(None, help="ROS 2 MCAP log(s); each gives one or more episodes (split at gaps)."),
     map_file: Path = typer.Option(
-        None, "--map", help="YAML mapping of topics and joint names (defaults fit the G1; see --print-map)."
+        None,
+        "--map",
+        help="A preset (unitree-ros2: Unitree's ROS 2 bridge; realsense: the RealSense driver's depth) or a YAML "
+        "mapping of topics and joint names. Without it each role takes its default name (see --print-map), else the "
+        "one known name of a preset in the log, else the one channel of its message type; an ambiguous role asks for --map.",
     ),
     repo_id: str = typer.Option("local/real_g1", help="Dataset id 'owner/name'."),
     root: Path = typer.Option(Path("datasets"), help="Dataset root; the dataset goes to ROOT/REPO_ID."),
@@ -45,6 +49,8 @@ def import_mcap_command(
 
     Joint states, IMU and odometry are interpolated onto the 50 Hz clock, depth images held at the
     camera's rate. Every log is converted before anything is written: a bad log changes nothing.
+    Which topic fed each role, and every slot filled from another source (a substitution), is
+    printed and recorded in each episode's metadata (`dwmp dataset info` shows them).
     """
     tm = load_map(map_file)
     if print_map:
@@ -97,6 +103,12 @@ def import_mcap_command(
             + (f", {lc.dropped} piece(s) under {min_episode_s:g} s dropped" if lc.dropped else ""),
             highlight=False,
         )
+        found = ", ".join(
+            f"{r} {t}" + ("" if how in ("map", "default name") else f" ({how})") for r, (t, how) in lc.topics.items()
+        )
+        console.print(f"  topics: {found}", highlight=False)
+        for slot, source in lc.substitutions.items():
+            console.print(f"  substituted: {slot} <- {source}", highlight=False)
         for note in lc.notes:
             console.print(f"  note: {note}", highlight=False)
     if res.interrupted:
@@ -112,7 +124,7 @@ def export_mcap_command(
     out_file: Path = typer.Option(..., "--out", help="MCAP file to write (protobuf, Foxglove schemas)."),
     force: bool = typer.Option(False, "--force", help="Overwrite --out if it already exists."),
 ) -> None:
-    """Export one dataset episode as MCAP for Foxglove or Rerun: joint states, base pose, depth, scene, reward."""
+    """Export one dataset episode as MCAP for Foxglove or Rerun: joint states, base pose, camera transforms, depth with its calibration, scene, reward."""
     writable_file(out_file, "the MCAP export")  # before reading the dataset: fail fast
     if out_file.exists() and not force:
         raise ExistsError(f"{out_file} already exists; pass --force to overwrite it")

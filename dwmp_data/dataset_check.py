@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from dwmp_data.episodes import PHASES
+from dwmp_data.episodes import PHASES, import_record
 from dwmp_data.errors import DatasetError
 from dwmp_data.features import DEPTH_KEY, DONE_KEY, FLOAT_KEYS, META_COLUMNS
 from dwmp_data.lerobot_io import check_schema, column_numpy, data_files, episode_table, read_info
@@ -50,6 +50,7 @@ def dataset_info(path: Path) -> dict:
     }
     return {
         "path": str(path),
+        "substitutions": substitution_summary(eps),
         "fps": info.get("fps"),
         "robot_type": info.get("robot_type"),
         "episodes": len(eps),
@@ -63,6 +64,15 @@ def dataset_info(path: Path) -> dict:
     }
 
 
+def substitution_summary(rows: list[dict]) -> dict[str, dict[str, int]]:
+    """slot -> {what stood in for it: episodes}, over the imported episodes that record it."""
+    out: dict[str, Counter] = defaultdict(Counter)
+    for r in rows:
+        for slot, source in ((import_record(r.get("settings")) or {}).get("substitutions") or {}).items():
+            out[slot][source] += 1
+    return {k: dict(v) for k, v in sorted(out.items())}
+
+
 def episode_info(path: Path, episode: int) -> dict:
     """One episode's metadata row (:func:`~dwmp_data.lerobot_io.episode_table`), its contacts as a
     list of event dicts (None when the dataset predates them)."""
@@ -73,6 +83,7 @@ def episode_info(path: Path, episode: int) -> dict:
     row = dict(rows[episode])
     text = row.get("contacts")
     row["contacts"] = None if text is None else [asdict(e) for e in events_from_json(text)]
+    row["import"] = import_record(row.get("settings"))
     return row
 
 

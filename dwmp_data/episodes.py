@@ -53,7 +53,8 @@ class EpisodeMeta:
     contacts: str | None = "[]"
     #: JSON of every setting that changes the data (the env config, the exploration levels), what
     #: ``collect --resume`` compares (:func:`dwmp_data.collect.data_settings`); None in a dataset
-    #: written before dwmp recorded it, "{}" where no simulator made the episode.
+    #: written before dwmp recorded it, "{}" where no simulator made the episode. An imported real
+    #: episode records its import under ``"import"`` (:func:`import_record`).
     settings: str | None = "{}"
 
     def to_json(self) -> str:
@@ -62,6 +63,20 @@ class EpisodeMeta:
     @classmethod
     def from_json(cls, text: str) -> EpisodeMeta:
         return cls(**json.loads(text))
+
+
+IMPORT_KEY = "import"
+
+
+def import_record(settings: str | None) -> dict | None:
+    """What ``import-mcap`` recorded in an episode's ``settings`` — the map, how each topic was found
+    (``found_by``), the ``substitutions`` (slot -> what stands in for it) — or None: not imported,
+    or imported before dwmp recorded it (older datasets stay readable)."""
+    try:
+        record = json.loads(settings or "{}").get(IMPORT_KEY)
+    except (ValueError, AttributeError):
+        return None
+    return record if isinstance(record, dict) else None
 
 
 @dataclass

@@ -475,6 +475,7 @@ def test_export_holds_the_dataset_episode_in_foxglove_schemas(exported):
         "/tf": "foxglove.FrameTransforms",
         "/odom": "foxglove.Odometry",
         "/depth": "foxglove.RawImage",
+        "/depth/camera_info": "foxglove.CameraCalibration",
         "/target": "foxglove.Point3InFrame",
         "/scene": "foxglove.SceneUpdate",
         "/step": "dwmp.Step",
@@ -573,7 +574,8 @@ def test_rerun_reads_the_export(exported):
     def rows(entity: str, column: str) -> int:
         return sum(int(ln.split(" with ")[1].split()[0]) for ln in lines if f"- {entity} - " in ln and column in ln)
 
-    assert rows("/tf", "Transform3D:translation") == res.frames  # base pose understood as transforms
+    # world -> pelvis -> torso_link -> depth_camera per frame, understood as transforms
+    assert rows("/tf", "Transform3D:translation") == 3 * res.frames
     assert rows("/depth", "Image:buffer") == res.messages["/depth"]  # depth understood as images
     assert rows("/joint_states", "foxglove.JointStates:message") == res.frames
 

@@ -26,7 +26,11 @@ Resampling, per frame time ``t``:
 
 Derived slots: ``gravity_b = Rᵀ(0, 0, -1)`` from the IMU orientation (else odometry); ``ang_vel_b``
 from the IMU gyro (else odometry twist); ``lin_vel_b`` from the odometry twist (nav_msgs gives it in
-the child = base frame; ``odometry_twist_frame: parent`` rotates it in), 0 without odometry. Not
+the child = base frame; ``odometry_twist_frame: parent`` rotates it in), 0 without odometry. The IMU,
+odometry and depth are required unless the map switches them off (null): a missing one is an error,
+and every slot filled from another source or a constant (these, joint velocities from positions,
+the action without a command, the target before the first one, the gait clock) is recorded in the
+episode's ``settings`` (``import.substitutions``: slot -> source), never only printed. Not
 logged, hence filled: ``gait_clock`` with the simulator's free-running 1 Hz clock from [0, π] at the
 episode's first frame; reward 0, success false, done on the last frame; ``observation.privileged``
 holds the odometry pose (orientation from the IMU and position 0 without odometry), the target and
@@ -46,6 +50,7 @@ one is written (about 9 KB per 50 Hz frame in memory), so a bad file leaves the 
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -54,13 +59,13 @@ from pathlib import Path
 import numpy as np
 from mcap.records import Channel, Message, Schema
 
-from dwmp_data.episodes import EpisodeData, EpisodeMeta
+from dwmp_data.episodes import IMPORT_KEY, EpisodeData, EpisodeMeta, import_record
 from dwmp_data.errors import DatasetError, ExistsError, MissingError, UsageError
 from dwmp_data.lerobot_io import EpisodeWriter, check_schema
 from dwmp_data.mcap_io import geometry as geo
 from dwmp_data.mcap_io.messages import ChannelReader
 from dwmp_data.mcap_io.reader import Damage, McapSource
-from dwmp_data.mcap_io.topic_map import ROLE_TYPES, TopicMap, schema_key
+from dwmp_data.mcap_io.topic_map import REQUIRED, ROLE_TYPES, ROLES, Resolution, TopicMap, resolve_topics, schema_key
 from dwmp_data.spec import ACTION, CONTROL_HZ, DEPTH_SHAPE, MAX_PRIMITIVES, NUM_JOINTS, PRIVILEGED, STATE, TARGET
 
 PERIOD_NS = 1_000_000_000 // CONTROL_HZ
@@ -217,13 +222,20 @@ class LogConversion:
     dropped: int  # pieces shorter than min_episode_s
     damage: Damage | None
     messages: dict[str, int]  # role -> messages read
+    topics: dict[str, tuple[str, str]] = field(default_factory=dict)  # role -> (topic, how it was found)
+
+    @property
+    def substitutions(self) -> dict[str, str]:
+        """slot -> what stands in for it, over every episode (each episode records its own)."""
+        return {k: v for e in self.episodes for k, v in import_record(e.meta.settings)["substitutions"].items()}
 
     @property
     def frames(self) -> int:
         return sum(len(e) for e in self.episodes)
 
 
-def check_channel(role: str, ch: Channel, schema: Schema | None) -> None:
+def check_channel(role: str | None, ch: Channel, schema: Schema | None) -> None:
+    """Refuse a channel dwmp cannot read (``role`` None: its encoding only, not its type)."""
     if schema is None:
         raise DatasetError(f"{ch.topic} has no schema; dwmp needs typed ROS 2 or protobuf messages")
     if (ch.message_encoding, schema.encoding) not in SUPPORTED_ENCODINGS:
@@ -231,41 +243,35 @@ def check_channel(role: str, ch: Channel, schema: Schema | None) -> None:
             f"{ch.topic}: message encoding {ch.message_encoding!r} with schema encoding {schema.encoding!r} "
             "is not supported; dwmp reads ROS 2 (cdr + ros2msg) and protobuf messages"
         )
-    if schema_key(schema.name) not in ROLE_TYPES[role]:
+    if role is not None and schema_key(schema.name) not in ROLE_TYPES[role]:
         raise DatasetError(f"{ch.topic} is {schema.name}; the {role} role needs {' or '.join(ROLE_TYPES[role])}")
 
 
-def check_topics(src: McapSource, tm: TopicMap, final: bool) -> list[str]:
-    """Refuse a log that lacks what the map needs (listing what it has); notes for skipped roles."""
-    for ch in src.channels.values():  # a mapped topic of the wrong kind says more than a missing one
+def find_topics(src: McapSource, tm: TopicMap) -> Resolution:
+    """Each role's topic in this log (:func:`~.topic_map.resolve_topics`); refuse a log that lacks
+    one or leaves one ambiguous, listing every such role and what the log has."""
+    present = {}
+    for ch in src.channels.values():
+        schema = src.schemas.get(ch.schema_id)
         role = tm.role_of(ch.topic)
-        if role:
-            check_channel(role, ch, src.schemas.get(ch.schema_id))
-    present = {ch.topic for ch in src.channels.values()}
-    missing, notes = [], []
-    for role, topic in tm.topics.items():
-        if not topic or topic in present:
-            continue
-        required = role == "joint_states" or role == "depth" or role in tm.explicit
-        if required:
-            missing.append(f"{role} ({topic})")
-        elif final:
-            notes.append(f"no {topic} ({role}) in the log: {_ABSENT[role]}")
-    if not any(tm.topics[r] in present for r in ("imu", "odometry") if tm.topics[r]):
-        missing.append(" or ".join(f"{r} ({tm.topics[r]})" for r in ("imu", "odometry") if tm.topics[r]))
-    if missing:
+        if role:  # a named topic of the wrong kind says more than a missing one (a default: its encoding)
+            check_channel(role if role in tm.explicit else None, ch, schema)
+        present[ch.topic] = schema.name if schema else ""
+    try:
+        res = resolve_topics(tm, present)
+    except DatasetError as e:
         where = "the intact part of the log" if src.damage else "the log"
         have = "; ".join(src.topic_table()) or "no topics"
-        raise DatasetError(
-            f"{src.path}: missing topic(s) {', '.join(missing)}; {where} has: {have}. "
-            "Name the right topics in --map (topics.<role>), or set an optional role to null"
-        )
-    return notes
+        raise DatasetError(f"{src.path}: {e} {where} has: {have}") from None
+    for ch in src.channels.values():
+        role = res.tm.role_of(ch.topic)
+        if role:
+            check_channel(role, ch, src.schemas.get(ch.schema_id))
+    return res
 
 
+#: What stands in for an optional role the log lacks (what the episode's substitutions say).
 _ABSENT = {
-    "imu": "orientation and angular velocity come from odometry",
-    "odometry": "lin_vel_b and the base position are 0",
     "target": "the target is 0",
     "command": "action = the next measured joint positions",
 }
@@ -307,23 +313,23 @@ def convert_log(
     """Read one MCAP log into episodes (nothing is written). ``fast=False`` decodes and keeps every
     message in full: slow, and the reference the fast paths are tested against."""
     src = McapSource(path, opts.allow_partial)
-    if src.have_summary:
-        check_topics(src, tm, final=False)  # fail before reading a single message
+    if not src.have_summary:  # no summary: the channels are known only once the records are read
+        for _ in src.records():
+            pass
+    found = find_topics(src, tm)  # fail before decoding a single message
+    wanted, tm = tm, found.tm
+    notes = [f"no {' or '.join(wanted.topics[r])} ({r}) in the log: {_ABSENT[r]}" for r in found.absent]
     streams = _scan(src, tm, frozenset(), on_progress, fast)
-    notes = []
     back = frozenset(r for r, s in streams.items() if s.went_back and not s.decode_all)
     if back:
         notes.append(
             f"stamps go backwards on {', '.join(streams[r].topic for r in sorted(back))}: read again, decoding every message"
         )
         streams = _scan(src, tm, back, None, fast)
-    notes += check_topics(src, tm, final=True)
-    silent = [r for r, t in tm.topics.items() if t and t in {c.topic for c in src.channels.values()} and r not in streams]
-    for role in silent:  # a channel without a single message
-        if role in ("joint_states", "depth") or role in tm.explicit:
-            raise DatasetError(f"{src.path}: topic {tm.topics[role]} ({role}) holds no messages")
-    if "imu" not in streams and "odometry" not in streams:
-        raise DatasetError(f"{src.path}: neither the imu nor the odometry topic holds messages")
+    for role in [r for r in ROLES if tm.topic(r) and r not in streams]:  # a channel without a single message
+        if role in REQUIRED or found.found_by[role] == "map":
+            raise DatasetError(f"{src.path}: topic {tm.topic(role)} ({role}) holds no messages")
+        notes.append(f"{tm.topic(role)} ({role}) holds no messages: {_ABSENT[role]}")
     if src.damage:
         notes.append(f"damaged at byte {src.damage.offset} of {src.size} ({src.damage.problem}): imported what came before")
     orient = streams.get("imu")
@@ -346,9 +352,15 @@ def convert_log(
     pieces = _pieces(valid or [], opts)
     min_frames = max(1, int(round(opts.min_episode_s * CONTROL_HZ)))
     keep = [p for p in pieces if len(p) >= min_frames]
-    episodes = [build_episode(streams, ticks, tm, Path(path).name) for ticks in keep]
+    episodes = [build_episode(streams, ticks, tm, Path(path).name, found.found_by) for ticks in keep]
     return LogConversion(
-        Path(path), episodes, notes, len(pieces) - len(keep), src.damage, {r: len(s.stamps) for r, s in streams.items()}
+        Path(path),
+        episodes,
+        notes,
+        len(pieces) - len(keep),
+        src.damage,
+        {r: len(s.stamps) for r, s in streams.items()},
+        {r: (tm.topic(r), how) for r, how in found.found_by.items()},
     )
 
 
@@ -391,12 +403,30 @@ def free_gait_clock(T: int) -> np.ndarray:
     return np.concatenate([np.sin(phase), np.cos(phase)], axis=1)
 
 
-def build_episode(streams: dict[str, Stream], ticks: np.ndarray, tm: TopicMap, source: str) -> EpisodeData:
+def _frames(n: int, T: int) -> str:
+    return "every frame" if n == T else f"{n} of {T} frames"
+
+
+def import_settings(tm: TopicMap, found_by: dict[str, str], subs: dict[str, str]) -> str:
+    """``EpisodeMeta.settings`` of an imported episode: the map used, how each topic was found,
+    and every substitution (slot -> what stands in for it)."""
+    record = {"map": tm.to_dict(), "found_by": found_by, "substitutions": subs}
+    return json.dumps({IMPORT_KEY: record}, sort_keys=True)
+
+
+def build_episode(
+    streams: dict[str, Stream], ticks: np.ndarray, tm: TopicMap, source: str, found_by: dict[str, str] | None = None
+) -> EpisodeData:
+    """One episode on ``ticks``. Every slot not measured by its own stream is filled from another
+    source or a constant; each such substitution is recorded in ``meta.settings`` (never silent)."""
     T = len(ticks)
     assert T > 0 and ticks.dtype == np.int64
+    subs: dict[str, str] = {"gait_clock": "the simulator's free-running 1 Hz clock (not logged)"}
     js, (_, _, i0, i1, _) = _lerp(streams["joint_states"], ticks)
     pos, vel = js[:, :NUM_JOINTS], js[:, NUM_JOINTS:]
     if np.isnan(vel).any():  # no logged velocity: slope of the bracketing positions
+        n = int(np.isnan(vel).any(axis=1).sum())
+        subs["joint_vel"] = f"slope of the {streams['joint_states'].topic} positions ({_frames(n, T)}: no velocities logged)"
         s = streams["joint_states"]
         dt = (s.t[i1] - s.t[i0]).astype(np.float64) / 1e9
         slope = (s.v[i1, :NUM_JOINTS] - s.v[i0, :NUM_JOINTS]) / np.where(dt > 0, dt, 1.0)[:, None]
@@ -416,6 +446,13 @@ def build_episode(streams: dict[str, Stream], ticks: np.ndarray, tm: TopicMap, s
     quat = imu["quat"] if imu is not None and not np.isnan(imu["quat"]).any() else odom["quat"]
     base_pos = odom["pos"] if odom else np.zeros((T, 3))
     base_quat = odom["quat"] if odom else quat
+    if imu is None:
+        subs["gravity_b"] = subs["ang_vel_b"] = f"odometry {streams['odometry'].topic} (imu switched off in the map)"
+    elif quat is not imu["quat"]:
+        subs["gravity_b"] = f"odometry {streams['odometry'].topic} orientation ({streams['imu'].topic} reports none)"
+    if odom is None:
+        subs["lin_vel_b"] = subs["base_pos_w"] = "0 (odometry switched off in the map)"
+        subs["base_quat_w"] = f"imu {streams['imu'].topic} orientation (odometry switched off in the map)"
 
     target_h = target_w = np.zeros((T, 3))
     if "target" in streams:
@@ -433,21 +470,32 @@ def build_episode(streams: dict[str, Stream], ticks: np.ndarray, tm: TopicMap, s
             target_w = base_pos + np.stack([c * p[:, 0] - sn * p[:, 1], sn * p[:, 0] + c * p[:, 1], p[:, 2]], 1)
         target_h = np.where(k[:, None] >= 0, target_h, 0.0)
         target_w = np.where(k[:, None] >= 0, target_w, 0.0)
+        if (k < 0).any():
+            subs["target_h"] = subs["target_w"] = f"0 before the first target ({_frames(int((k < 0).sum()), T)})"
+    else:
+        subs["target_h"] = subs["target_w"] = "0 (no target topic)"
 
     if "command" in streams:
         s = streams["command"]
         ka, kp = held(s.t, ticks + PERIOD_NS - 1), held(s.t, ticks - 1)
         action = np.where(ka[:, None] >= 0, s.v[np.maximum(ka, 0)], pos)
         prev_action = np.where(kp[:, None] >= 0, s.v[np.maximum(kp, 0)], pos)
+        if (kp < 0).any():
+            n = int((kp < 0).sum())
+            subs["prev_action"] = f"measured joint positions before the first command ({_frames(n, T)})"
+            if (ka < 0).any():
+                subs["action"] = f"measured joint positions before the first command ({_frames(int((ka < 0).sum()), T)})"
     else:
         action = np.concatenate([pos[1:], pos[-1:]])
         prev_action = np.concatenate([pos[:1], action[:-1]])
+        subs["action"] = subs["prev_action"] = "measured joint positions 20 ms later (no command topic)"
 
     if "depth" in streams:
         s = streams["depth"]
         depth = s.v[np.maximum(held(s.t, ticks), 0)]
     else:
         depth = np.zeros((T, *DEPTH_SHAPE), np.uint16)
+        subs["depth"] = "0 = invalid pixels (depth switched off in the map)"
 
     state = pack_rows(
         STATE,
@@ -472,6 +520,7 @@ def build_episode(streams: dict[str, Stream], ticks: np.ndarray, tm: TopicMap, s
         exploration=-1,
         contact_steps=-1,
         episode_return=0.0,
+        settings=import_settings(tm, found_by or {}, subs),
         **REAL,
     )
     done = np.zeros(T, bool)

@@ -37,6 +37,11 @@ FIELDS: dict[str, str] = {
     "sensor_msgs/Image": (
         "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data"
     ),
+    "sensor_msgs/RegionOfInterest": "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify",
+    "sensor_msgs/CameraInfo": (
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\n"
+        "float64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi"
+    ),
     "nav_msgs/Odometry": (
         "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
         "geometry_msgs/TwistWithCovariance twist"
@@ -59,10 +64,18 @@ def msgdef(name: str) -> str:
     return "\n".join(parts) + "\n"
 
 
-#: Schema name (``pkg/msg/Name``, as rosbag2 writes it) -> schema text.
+#: Schema name (``pkg/msg/Name``, as rosbag2 writes it) -> schema text; CameraInfo is not read,
+#: but a camera driver publishes it beside the depth images, as the importer must tolerate.
 MSGDEFS: dict[str, str] = {
     f"{n.split('/')[0]}/msg/{n.split('/')[1]}": msgdef(n)
-    for n in ("sensor_msgs/JointState", "sensor_msgs/Imu", "sensor_msgs/Image", "nav_msgs/Odometry", "geometry_msgs/PointStamped")
+    for n in (
+        "sensor_msgs/JointState",
+        "sensor_msgs/Imu",
+        "sensor_msgs/Image",
+        "nav_msgs/Odometry",
+        "geometry_msgs/PointStamped",
+        "sensor_msgs/CameraInfo",
+    )
 }
 
 
@@ -190,6 +203,25 @@ class Ros2LogWriter:
             t_ns,
             **kw,
         )
+
+    def camera_info(self, topic: str, t_ns: int, height: int, width: int, frame_id: str = "depth_camera", **kw) -> None:
+        """A pinhole calibration (90° field of view), what a camera driver sends beside its images."""
+        f = width / 2
+        k = [f, 0.0, width / 2, 0.0, f, height / 2, 0.0, 0.0, 1.0]
+        msg = {
+            "header": _header(t_ns, frame_id),
+            "height": height,
+            "width": width,
+            "distortion_model": "plumb_bob",
+            "d": [0.0] * 5,
+            "k": k,
+            "r": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            "p": k[:3] + [0.0] + k[3:6] + [0.0] + k[6:] + [0.0],
+            "binning_x": 0,
+            "binning_y": 0,
+            "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+        }
+        self.write(topic, "sensor_msgs/msg/CameraInfo", msg, t_ns, **kw)
 
     def point(self, topic: str, t_ns: int, xyz, frame_id: str = "odom", **kw) -> None:
         self.write(topic, "geometry_msgs/msg/PointStamped", {"header": _header(t_ns, frame_id), "point": _xyz(xyz)}, t_ns, **kw)
