@@ -48,6 +48,7 @@ from dwmp_data.episodes import EpisodeData, depth_to_mm
 from dwmp_data.lerobot_io import check_features, depth_shape_of, read_info
 from dwmp_data.sampler import read_dataset_episode
 from dwmp_data.spec import DEPTH_FAR, JOINT_GROUPS, JOINT_INDEX, STATE, TARGET, wire_signature
+from dwmp_models.horizon_plot import PlotWorker, plot_vs_k
 
 RECON, OPENLOOP, ROLLING = "depth/reconstruction", "depth/openloop", "depth/rolling"
 ERROR = "depth/error"
@@ -102,6 +103,14 @@ def inspect_episode(
     if checkpoint is None:
         rec = rre.inspect_episode(dataset, episode, sink, log=log)
         return InspectResult(rec.location, rec.stream, {"model": None}, rec)
+    plots = PlotWorker()  # matplotlib warms up on the other core meanwhile
+    try:
+        return _inspect_with_model(dataset, episode, sink, Path(checkpoint), context, horizon, title, plots, log)
+    finally:
+        plots.close()
+
+
+def _inspect_with_model(dataset, episode, sink, checkpoint, context, horizon, title, plots, log) -> InspectResult:
     from dwmp_models.checkpoint import load_world_model
     from dwmp_models.imagination import check_span, episode_batch, imagine_episode
 
@@ -115,7 +124,7 @@ def inspect_episode(
 
     def fill(rec: rr.RecordingStream) -> None:
         rre.log_episode(rec, ep, title)
-        log_imagination(rec, ep, im, norm)
+        log_imagination(rec, ep, im, norm, plots)
         rec.log(MODEL_META, rr.TextDocument(model_markdown(summary, im), media_type=rr.MediaType.MARKDOWN), static=True)
 
     rec = rre.record(sink, bp, f"{title} + {ck['model_config']['kind']}", fill)
@@ -132,7 +141,7 @@ def _abs_error_mm(pred_mm: np.ndarray, truth_mm: np.ndarray) -> np.ndarray:
     return np.abs(pred_mm.astype(np.int32) - truth_mm.astype(np.int32)).astype(np.uint16)
 
 
-def log_imagination(rec: rr.RecordingStream, ep: EpisodeData, im, norm) -> None:
+def log_imagination(rec: rr.RecordingStream, ep: EpisodeData, im, norm, plots: PlotWorker | None = None) -> None:
     from dwmp_models.batch import depth_unit  # (torch: imported only when a model is inspected)
 
     T = len(ep)
@@ -175,7 +184,7 @@ def log_imagination(rec: rr.RecordingStream, ep: EpisodeData, im, norm) -> None:
         [f"{g} |q error| (k={im.horizon})" for g in JOINT_GROUPS],
         fr,
     )
-    log_horizon_error(rec, im)
+    log_horizon_error(rec, im, plots)
 
 
 def _split_prop(prop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -188,33 +197,15 @@ def _group_cols(group: str) -> list[int]:
     return [JOINT_INDEX[n] for n in JOINT_GROUPS[group]]
 
 
-def log_horizon_error(rec: rr.RecordingStream, im) -> None:
-    """Error vs horizon k as static plots (PNG, drawn once): Rerun plots against the active
-    timeline only, and its bar charts name their series by entity path."""
-    k = np.arange(1, im.horizon + 1)
+def log_horizon_error(rec: rr.RecordingStream, im, plots: PlotWorker | None = None) -> None:
+    """Error vs horizon k as static plots (images drawn once by matplotlib): Rerun plots against
+    the active timeline only, and its bar charts name their series by entity path."""
     depth = [("model", im.depth_mse_k, MODE_COLORS[2]), ("copy last frame", im.copy_last_mse_k, MODE_COLORS[0])]
-    rec.log(HORIZON_DEPTH, rr.Image(_plot_vs_k(k, depth, "depth MSE (far clip = 1)")), static=True)
     prop = [("model", im.prop_mse_k, MODE_COLORS[1])]
-    rec.log(HORIZON_PROP, rr.Image(_plot_vs_k(k, prop, "proprio MSE (normalised)")), static=True)
-
-
-def _plot_vs_k(k: np.ndarray, curves: list[tuple[str, np.ndarray, np.ndarray]], ylabel: str) -> np.ndarray:
-    """A small line plot vs horizon k as an RGB array."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(4.0, 2.6), dpi=100)
-    ax = fig.add_axes((0.19, 0.2, 0.77, 0.75))  # fixed margins: a constrained layout costs ~0.2 s per plot
-    for name, values, color in curves:
-        ax.plot(k, values, marker="o", markersize=3, color=color / 255.0, label=name)
-    ax.set_xlabel("horizon k (steps of 20 ms)")
-    ax.set_ylabel(ylabel)
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    specs = [(depth, "depth MSE (far clip = 1)"), (prop, "proprio MSE (normalised)")]
+    images = plots.draw(specs) if plots is not None else [plot_vs_k(c, y) for c, y in specs]
+    rec.log(HORIZON_DEPTH, rr.Image(images[0]), static=True)
+    rec.log(HORIZON_PROP, rr.Image(images[1]), static=True)
 
 
 def _summary(im, ck: dict, checkpoint) -> dict:

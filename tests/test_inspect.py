@@ -553,3 +553,19 @@ def test_serve_prints_the_web_viewer_address(tiny_dataset):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_plot_worker_draws_what_the_process_would_and_falls_back():
+    """The child process draws the same pixels as this process; a dead child costs time, not plots."""
+    from dwmp_models.horizon_plot import PlotWorker, plot_vs_k
+
+    specs = [([("model", np.linspace(0.01, 0.02, 8), np.array([214, 39, 40]))], "depth MSE")]
+    here = plot_vs_k(*specs[0])
+    worker = PlotWorker()
+    (there,) = worker.draw(specs)
+    assert there.dtype == np.uint8 and there.shape == here.shape and np.array_equal(there, here)
+    dead = PlotWorker()
+    dead.proc.kill()
+    dead.proc.wait()
+    (fallback,) = dead.draw(specs)
+    assert np.array_equal(fallback, here)
