@@ -35,7 +35,7 @@ web viewer.
 What a user sees first (issue 15): the viewer opens following the recording to its last frame
 (:data:`OPEN_PLAY_STATE`; Rerun's blueprint cannot place the time cursor), so every view is chosen
 to hold data there; view titles fit a 1600 px screen (:data:`MAX_TITLE` in the depth grid);
-plots with more than :data:`LEGEND_MAX_SERIES` series hide their legend (hovering names a curve);
+plots show a legend only for 2 to :data:`LEGEND_MAX_SERIES` series (hovering names a curve);
 truth is drawn as lines and predictions as markers in a tint of the truth's colour.
 """
 
