@@ -576,6 +576,27 @@ def _student_rollout_speed(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("camera_reprojection")
+def _camera_reprojection(r: dict, args: dict) -> list[str]:
+    rows = [
+        [f"{x['family']} ({x['seed']})", num(x["valid_px"]), str(x["max_mm"]), f"{x['p99_mm']:.1f}", f"{x['mean_mm']:.2f}"]
+        for x in r["rows"]
+    ]
+    out = table(["family (seed)", "px compared", "max error (mm)", "99th percentile (mm)", "mean (mm)"], rows)
+    ms = r["render_ms"]
+    p99 = max(x["p99_mm"] for x in r["rows"])
+    cam = r["source_camera"]
+    return out + [
+        "",
+        f"Source: {cam['width']}x{cam['height']} (fx {cam['fx']:.1f}, fy {cam['fy']:.1f}), the G1 {args['steps']} steps into a seen "
+        f"scene, noise off; compared where both images are valid and short of the far clip.",
+        f"Render per camera frame: dataset 64x64 {ms['dataset_64x64']:.3f} ms, D435 {ms['d435_106x60']:.3f} ms "
+        f"({ms['d435_106x60'] / ms['dataset_64x64']:.2f}x; best of 5 x 300).",
+        f"Target ≤ {r['target_mm']} mm: **{verdict(p99, r['target_mm'], at_least=False)} at the 99th percentile ({p99:.1f} mm)**; "
+        f"max {max(x['max_mm'] for x in r['rows'])} mm.",
+    ]
+
+
 @renders("student_eval")
 def _student_eval(r: dict, args: dict) -> list[str]:
     fams = r["families"]
