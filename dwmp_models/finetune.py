@@ -571,6 +571,13 @@ def _env_dict(env_cfg: EnvConfig) -> dict:
     return json.loads(json.dumps(asdict(env_cfg), default=str))
 
 
+def _at_defaults(old, default):
+    """``old`` with every key it lacks (at any depth) taken from ``default``."""
+    if not (isinstance(old, dict) and isinstance(default, dict)):
+        return old
+    return {**default, **{k: _at_defaults(v, default.get(k)) for k, v in old.items()}}
+
+
 def _val_windows(store: FrameStore, cfg: FinetuneConfig) -> dict | None:
     """Fixed held-out teacher windows (evenly spaced, deterministic) for Fig. 4's validation loss."""
     try:
@@ -595,14 +602,13 @@ def _load_resume(path: Path, settings: dict, identity: str) -> dict:
     from dwmp_models.checkpoint import read_checkpoint
 
     ck = read_checkpoint(path, STUDENT_FORMAT, "dwmp student checkpoint", "train one with `dwmp finetune-student`")
-    old = ck["settings"]
-    diff = {}
     # a setting added after the run started is compared at its default (what the run did without it)
-    defaults = asdict(FinetuneConfig())
+    defaults = {"finetune": asdict(FinetuneConfig()), "student": asdict(StudentConfig()), "env": _env_dict(EnvConfig())}
+    old = {k: _at_defaults(v, defaults.get(k)) for k, v in ck["settings"].items()}
+    diff = {}
     for k, v in settings.items():
         if k == "finetune":
-            was = {f: old[k].get(f, defaults[f]) for f in v}
-            diff.update({f: (was[f], x) for f, x in v.items() if f not in RESUMABLE and was[f] != x})
+            diff.update({f: (old[k][f], x) for f, x in v.items() if f not in RESUMABLE and old[k][f] != x})
         elif old.get(k) != v:
             diff[k] = (old.get(k), v)
     if diff:

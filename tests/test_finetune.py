@@ -248,6 +248,7 @@ def test_resume_refuses_changed_settings_and_accepts_ones_added_since(tiny_datas
         _run(tiny_dataset, tiny_wm, out, replace(one, iterations=2, lr=1e-3), resume=True)
     ck = torch.load(out / "last.pt", weights_only=False)
     del ck["settings"]["finetune"]["awr_temperature"]  # as a run started before the option existed
+    del ck["settings"]["env"]["depth"]["intrinsics"]  # a nested one (the camera model came later)
     torch.save(ck, out / "last.pt")
     summary = _run(tiny_dataset, tiny_wm, out, replace(one, iterations=2, bc_warmup_steps=99), resume=True)
     assert summary["iteration"] == 2
