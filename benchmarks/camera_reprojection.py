@@ -1,13 +1,16 @@
 """Real depth reprojected into the dataset's camera (issue 13): how close, and what the real
 geometry would cost the simulator.
 
-For each family and seed the G1 stands ``--steps`` control steps into a seen scene; the same
-simulator state is rendered noise-free through a RealSense D435 decimated to 106x60 (87 x 58
-degrees) and through the dataset's 64x64 / 90 degree camera, the D435 image is reprojected into
-64x64 (``dwmp_data.camera.reproject_depth``) and compared where both are valid and short of the far
-clip. Then one D435 frame vs one dataset frame is timed (best of 5 x 300 renders)::
+For each family and seed the G1 stands in a seen scene and, every ``--every`` control steps
+(``--frames`` times), the same simulator state is rendered noise-free through a RealSense D435
+decimated to 106x60 (87 x 58 degrees) and through the dataset's 64x64 / 90 degree camera; the D435
+image is reprojected into 64x64 (``dwmp_data.camera.reproject_depth``) and compared where both are
+valid and short of the far clip. "Kept" is the share of the 64x64 pixels inside the D435's view that
+come out valid, noise-free and with the simulator's sensor noise (``DepthNoise()``: Gaussian
+growing with z squared, dropouts, holes) on the D435 image. Then one D435 frame vs one dataset frame
+is timed (best of 5 x 300 renders), and the reprojection of one frame::
 
-    python benchmarks/camera_reprojection.py [--seeds 3 4] [--steps 20]
+    python benchmarks/camera_reprojection.py [--seeds 3 4] [--frames 3] [--every 20]
 """
 
 from __future__ import annotations
@@ -23,15 +26,16 @@ TARGET_MM = 10
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--families", nargs="+", default=["ceil", "narrow", "bar", "mceilbar"])
+    ap.add_argument("--families", nargs="+", default=["ceil", "narrow", "bar", "mbar", "mceilbar"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[3, 4])
-    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--every", type=int, default=20)
     _record.add_results_arg(ap, "camera_reprojection")
     args = ap.parse_args()
     clock = _record.start()
     from dwmp_data.camera import Pinhole, reproject_depth
     from dwmp_data.episodes import depth_to_mm
-    from dwmp_data.sim.depth import DepthCamera, DepthConfig, DepthNoise
+    from dwmp_data.sim.depth import DepthCamera, DepthConfig, DepthNoise, apply_noise
     from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
     from dwmp_data.sim.scenes import make_scene
     from dwmp_data.spec import DEFAULT_JOINT_POS, DEPTH_FAR
@@ -39,30 +43,47 @@ def main() -> None:
     d435 = Pinhole.centred(106, 60, 87.0, 58.0)
     clean = DepthNoise(enabled=False)
     far_mm = DEPTH_FAR * 1000
-    rows, env, real = [], None, None
+    dst = DepthConfig().camera
+    u, v = d435.project(dst.rays())
+    inside = ((u >= 0) & (u <= d435.width - 1) & (v >= 0) & (v <= d435.height - 1)).reshape(dst.height, dst.width)
+    rng = np.random.default_rng(0)
+    rows, env, real, real_mm = [], None, None, None
     for family in args.families:
         for seed in args.seeds:
             env = G1ObstacleEnv(EnvConfig(depth=DepthConfig(noise=clean)), seed=seed)
             env.reset(make_scene(family, "seen", seed))
-            for _ in range(args.steps):
-                env.step(DEFAULT_JOINT_POS.copy())
             real = DepthCamera(
                 env.camera.world, env.camera.cam_id, DepthConfig(height=60, width=106, intrinsics=d435, noise=clean)
             )
-            real_mm, sim_mm = depth_to_mm(real.render(env.d)), depth_to_mm(env.camera.render(env.d))
-            out = reproject_depth(real_mm, d435, DepthConfig().camera)
-            both = (out > 0) & (sim_mm > 0) & (sim_mm < far_mm) & (out < far_mm)
-            err = np.abs(out.astype(np.int64) - sim_mm.astype(np.int64))[both]
+            errs, kept, kept_noisy = [], [], []
+            for _ in range(args.frames):
+                for _ in range(args.every):
+                    env.step(DEFAULT_JOINT_POS.copy())
+                clean_m = real.render(env.d)
+                real_mm, sim_mm = depth_to_mm(clean_m), depth_to_mm(env.camera.render(env.d))
+                out = reproject_depth(real_mm, d435, dst)
+                both = (out > 0) & (sim_mm > 0) & (sim_mm < far_mm) & (out < far_mm)
+                errs.append(np.abs(out.astype(np.int64) - sim_mm.astype(np.int64))[both])
+                kept.append((out[inside] > 0).mean())
+                noisy = depth_to_mm(apply_noise(clean_m, DepthNoise(), DEPTH_FAR, rng))
+                kept_noisy.append((reproject_depth(noisy, d435, dst)[inside] > 0).mean())
+            err = np.concatenate(errs)
             row = {
                 "family": family,
                 "seed": seed,
-                "valid_px": int(both.sum()),
+                "valid_px": int(err.size),
                 "max_mm": int(err.max()),
+                "over_10mm": int((err > TARGET_MM).sum()),
                 "p99_mm": float(np.percentile(err, 99)),
                 "mean_mm": float(err.mean()),
+                "kept": float(np.mean(kept)),
+                "kept_noisy": float(np.mean(kept_noisy)),
             }
             rows.append(row)
-            print(f"{family:9s} seed {seed}: {row['valid_px']} px, max {row['max_mm']} mm, p99 {row['p99_mm']:.1f} mm")
+            print(
+                f"{family:9s} seed {seed}: {row['valid_px']} px, max {row['max_mm']} mm, > 10 mm {row['over_10mm']}, "
+                f"p99 {row['p99_mm']:.1f} mm, kept {row['kept']:.3f} (noisy {row['kept_noisy']:.3f})"
+            )
 
     def best_ms(f, n=300) -> float:
         best = float("inf")
@@ -74,7 +95,10 @@ def main() -> None:
         return best * 1e3
 
     sim_ms, real_ms = best_ms(lambda: env.camera.render(env.d)), best_ms(lambda: real.render(env.d))
-    print(f"render: 64x64 {sim_ms:.3f} ms, D435 106x60 {real_ms:.3f} ms ({real_ms / sim_ms:.2f}x)")
+    reproject_ms = best_ms(lambda: reproject_depth(real_mm, d435, dst), 50)
+    print(
+        f"render: 64x64 {sim_ms:.3f} ms, D435 106x60 {real_ms:.3f} ms ({real_ms / sim_ms:.2f}x); reproject {reproject_ms:.2f} ms"
+    )
     _record.write(
         args.results,
         "camera_reprojection",
@@ -83,6 +107,7 @@ def main() -> None:
             "source_camera": vars(d435),
             "rows": rows,
             "render_ms": {"dataset_64x64": sim_ms, "d435_106x60": real_ms},
+            "reproject_ms": reproject_ms,
             "target_mm": TARGET_MM,
         },
         clock,

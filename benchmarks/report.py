@@ -579,22 +579,37 @@ def _student_rollout_speed(r: dict, args: dict) -> list[str]:
 @renders("camera_reprojection")
 def _camera_reprojection(r: dict, args: dict) -> list[str]:
     rows = [
-        [f"{x['family']} ({x['seed']})", num(x["valid_px"]), str(x["max_mm"]), f"{x['p99_mm']:.1f}", f"{x['mean_mm']:.2f}"]
+        [
+            f"{x['family']} ({x['seed']})",
+            num(x["valid_px"]),
+            str(x["max_mm"]),
+            str(x.get("over_10mm", "—")),
+            f"{x['p99_mm']:.1f}",
+            f"{x['mean_mm']:.2f}",
+            f"{x['kept']:.3f}" if "kept" in x else "—",
+            f"{x['kept_noisy']:.3f}" if "kept_noisy" in x else "—",
+        ]
         for x in r["rows"]
     ]
-    out = table(["family (seed)", "px compared", "max error (mm)", "99th percentile (mm)", "mean (mm)"], rows)
+    head = ["family (seed)", "px compared", "max error (mm)", "px > 10 mm", "99th pct (mm)", "mean (mm)", "kept", "kept, noisy"]
+    out = table(head, rows)
     ms = r["render_ms"]
     p99 = max(x["p99_mm"] for x in r["rows"])
+    n, over = sum(x["valid_px"] for x in r["rows"]), sum(x.get("over_10mm", 0) for x in r["rows"])
     cam = r["source_camera"]
-    return out + [
+    frames = f"{args['frames']} frames {args['every']} steps apart" if "frames" in args else f"{args['steps']} steps in"
+    out += [
         "",
-        f"Source: {cam['width']}x{cam['height']} (fx {cam['fx']:.1f}, fy {cam['fy']:.1f}), the G1 {args['steps']} steps into a seen "
-        f"scene, noise off; compared where both images are valid and short of the far clip.",
+        f"Source: {cam['width']}x{cam['height']} (fx {cam['fx']:.1f}, fy {cam['fy']:.1f}), the G1 standing in a seen scene "
+        f"({frames}), noise off; compared where both images are valid and short of the far clip. "
+        "Kept: share of the 64x64 pixels inside the D435's view that come out valid.",
         f"Render per camera frame: dataset 64x64 {ms['dataset_64x64']:.3f} ms, D435 {ms['d435_106x60']:.3f} ms "
-        f"({ms['d435_106x60'] / ms['dataset_64x64']:.2f}x; best of 5 x 300).",
+        f"({ms['d435_106x60'] / ms['dataset_64x64']:.2f}x; best of 5 x 300)"
+        + (f"; reprojection {r['reproject_ms']:.2f} ms per frame." if "reproject_ms" in r else "."),
         f"Target ≤ {r['target_mm']} mm: **{verdict(p99, r['target_mm'], at_least=False)} at the 99th percentile ({p99:.1f} mm)**; "
-        f"max {max(x['max_mm'] for x in r['rows'])} mm.",
+        f"{over} of {num(n)} pixels ({over / n:.3%}) over it, max {max(x['max_mm'] for x in r['rows'])} mm.",
     ]
+    return out
 
 
 @renders("student_eval")

@@ -16,12 +16,16 @@ holes.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from dwmp_data.errors import UsageError
+from dwmp_data.spec import DEPTH_FAR
+
+FAR_MM = int(round(DEPTH_FAR * 1000))
 
 
 @dataclass(frozen=True)
@@ -79,44 +83,139 @@ class Pinhole:
         return self.fx * rays[..., 0] / rays[..., 2] + self.cx, self.fy * rays[..., 1] / rays[..., 2] + self.cy
 
 
-#: The source pixels around a target ray are taken for one surface when their inverse depths are
-#: affine (a plane's inverse depth is affine in the pixel coordinates, so bilinear interpolation
-#: of it is exact there) to within PLANE_TOL of their mean, and span less than SPAN of it (an edge
-#: along a pixel row is affine too: two corners per surface). SPAN also passes a stereo sensor's
-#: noise (~1-2 % at 2 m). What neither catches is a crease between two planes (a wall's foot):
-#: depth peaks there between the samples and interpolation cuts the peak, by up to ~12 mm at 2 m
-#: between the D435's 106x60 and the dataset's 64x64 (tests/test_camera.py).
-PLANE_TOL, SPAN = 0.005, 0.05
+#: How a target ray's depth is taken from the four source pixels around it. Inverse depth is affine
+#: in the pixel coordinates on a plane, so bilinear interpolation of it is exact there; on a curved
+#: surface (a cylinder bar), across a crease (a wall's foot, where depth peaks between samples) or
+#: a depth edge it is not, and its error is bounded by the second differences of inverse depth
+#: along the rows and columns through those pixels (:func:`_kink_error`). A ray whose bound
+#: exceeds ERR_MM is invalid (0), as a
+#: sensor's own holes; so is one whose corners spread more than SPAN of their inverse depth (a
+#: surface seen edge-on). Sensor noise also makes second differences: the part of each within
+#: NOISE_K sigmas of the image's own noise does not count. A stereo sensor's noise grows with
+#: depth (relative noise s * z); s is estimated per image from the median second difference
+#: (planes give 0, noise a half-normal).
+ERR_MM, SPAN, NOISE_K = 4.0, 0.05, 4.0
+BLIND = 1e9  # a second difference that cannot be read: larger than any bound allows
+_SQRT6 = math.sqrt(6.0)  # a second difference of three independent samples has sqrt(6) sigmas
 
 
-def reproject_depth(depth_mm: np.ndarray, src: Pinhole, dst: Pinhole) -> np.ndarray:
-    """uint16 millimetre depth (..., src.height, src.width) seen through ``src`` -> the same scene
-    through ``dst`` (same optical centre and axes): inverse depth interpolated bilinearly within a
-    surface; 0 where the target ray leaves the source image, lands next to an invalid (0) source
-    pixel or straddles a depth edge."""
-    assert depth_mm.dtype == np.uint16 and depth_mm.shape[-2:] == (src.height, src.width), (depth_mm.shape, src)
-    lead = depth_mm.shape[:-2]
-    img = depth_mm.reshape(-1, src.height, src.width).astype(np.float64)
+def _second_differences(inv: np.ndarray, axis: int) -> np.ndarray:
+    """(inv[i-1] - 2 inv[i] + inv[i+1]) / inv[i] along ``axis`` of (N, H, W) inverse depth (0: a
+    hole, -1: far-clipped); NaN where it cannot be taken (an image border, a hole among the three),
+    BLIND where a surface meets the far clip (no curve can be read there)."""
+    a = np.moveaxis(inv, axis, -1)
+    d = np.full_like(a, np.nan)
+    lo, mid, hi = a[..., :-2], a[..., 1:-1], a[..., 2:]
+    ok = (lo > 0) & (mid > 0) & (hi > 0)
+    far = (lo < 0) | (mid < 0) | (hi < 0)
+    mixed = far & ((lo > 0) | (mid > 0) | (hi > 0))
+    d[..., 1:-1] = np.where(ok, (lo - 2 * mid + hi) / np.where(ok, mid, 1.0), np.where(mixed, BLIND, np.nan))
+    return np.moveaxis(d, -1, axis)
+
+
+def _kink_error(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Bound on linear interpolation's relative error at ``t`` in [0, 1] between two samples whose
+    (signed) second differences are ``a`` and ``b``. A kink of size k at s between them gives a =
+    k (1 - s), b = k s (one sign) and an error k min(t (1 - s), s (1 - t)) <= min(a b / k, k t,
+    k (1 - t)); a smooth curve (a = b) is bounded 4x over. A step of size h between them gives a = h,
+    b = -h (opposite signs) and an error up to h. One bent, the other not: the kink lies on a
+    sample, and the segment between them is straight."""
+    step = a * b < 0
+    a, b = np.abs(a), np.abs(b)
+    k = a + b
+    kink = np.minimum(a * b / np.maximum(k, 1e-30), k * np.minimum(t, 1 - t))
+    return np.where(step, np.maximum(a, b), kink)
+
+
+def depth_noise_scale(depth_mm: np.ndarray, far_mm: int = FAR_MM) -> np.ndarray:
+    """Per image of (N, H, W) millimetres, the relative depth noise per metre ``s`` (noise = s * z):
+    from the median second difference along rows, which planes leave at 0 and noise makes half-normal."""
+    img = depth_mm.astype(np.float32)
+    surf = (img > 0) & (img < far_mm)
+    with np.errstate(divide="ignore"):
+        return _noise_scale(_second_differences(np.where(surf, 1 / img, 0), 2), img)
+
+
+def _noise_scale(d2_rows: np.ndarray, img: np.ndarray) -> np.ndarray:
+    out = np.zeros(len(img))
+    for n in range(len(img)):
+        taken = np.isfinite(d2_rows[n]) & (d2_rows[n] < BLIND)
+        if taken.any():
+            out[n] = np.median(np.abs(d2_rows[n][taken]) / (img[n][taken] * 1e-3)) / (0.6745 * _SQRT6)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _footprint(src: Pinhole, dst: Pinhole):
+    """Per target pixel: inside the source view, the four source pixels (flat indices) around its
+    ray and its fractional position (du, dv) between them. A corner that carries no weight (a ray
+    through a pixel column or row) repeats its neighbour, so it cannot spoil the result."""
     u, v = src.project(dst.rays())
     inside = (u >= 0) & (u <= src.width - 1) & (v >= 0) & (v <= src.height - 1)
     u0 = np.clip(np.floor(u), 0, max(src.width - 2, 0)).astype(np.int64)
     v0 = np.clip(np.floor(v), 0, max(src.height - 2, 0)).astype(np.int64)
     du, dv = np.clip(u - u0, 0.0, 1.0), np.clip(v - v0, 0.0, 1.0)
-    u1, v1 = np.minimum(u0 + 1, src.width - 1), np.minimum(v0 + 1, src.height - 1)
-    corners = np.stack([img[:, v0, u0], img[:, v0, u1], img[:, v1, u0], img[:, v1, u1]], -1)  # (N, HW, 4)
-    weights = np.stack([(1 - du) * (1 - dv), du * (1 - dv), (1 - du) * dv, du * dv], -1)  # (HW, 4)
-    used = weights > 1e-9  # a corner with no weight (a ray through a pixel row or column) cannot spoil it
-    valid = np.where(used, corners > 0, True).all(-1)
+    u1 = np.where(du > 1e-9, np.minimum(u0 + 1, src.width - 1), u0)
+    v1 = np.where(dv > 1e-9, np.minimum(v0 + 1, src.height - 1), v0)
+    u0, v0 = np.where(du < 1 - 1e-9, u0, u1), np.where(dv < 1 - 1e-9, v0, v1)
+    w = src.width
+    corners = (v0 * w + u0, v0 * w + u1, v1 * w + u0, v1 * w + u1)
+    return inside, corners, du, dv
+
+
+def reproject_depth(depth_mm: np.ndarray, src: Pinhole, dst: Pinhole, far_mm: int = FAR_MM) -> np.ndarray:
+    """uint16 millimetre depth (..., src.height, src.width) seen through ``src`` -> the same scene
+    through ``dst`` (same optical centre and axes): inverse depth interpolated bilinearly where that
+    is within ERR_MM; 0 where the target ray leaves the source image, lands next to an invalid (0)
+    source pixel, or falls across an edge or a crease. Far-clipped pixels (``far_mm``: nothing in
+    range) give the far clip between them and nothing next to a surface (where the surface leaves
+    the range is unknown)."""
+    assert depth_mm.dtype == np.uint16 and depth_mm.shape[-2:] == (src.height, src.width), (depth_mm.shape, src)
+    if src == dst:
+        return depth_mm.copy()
+    lead = depth_mm.shape[:-2]
+    img = depth_mm.reshape(-1, src.height, src.width).astype(np.float32)  # 1e-7 relative: ample for mm
+    n = len(img)
+    surf_img = (img > 0) & (img < far_mm)
     with np.errstate(divide="ignore"):
-        inv = np.where(corners > 0, 1.0 / corners, 0.0)
-    mean = np.maximum((inv * used).sum(-1) / used.sum(-1), 1e-12)
-    lo = np.where(used, inv, np.inf).min(-1)
-    hi = np.where(used, inv, -np.inf).max(-1)
-    cross = np.abs(inv[..., 0] + inv[..., 3] - inv[..., 1] - inv[..., 2])  # 0 for a plane
-    cross = np.where(used.all(-1), cross, 0.0)  # fewer than 4 corners: a line, affine by itself
-    one_surface = (cross <= PLANE_TOL * mean) & (hi - lo <= SPAN * mean)
-    ok = inside & valid & one_surface
-    inv_out = (inv * weights).sum(-1)
+        inv_img = np.where(surf_img, np.float32(1) / img, np.where(img > 0, np.float32(-1), np.float32(0)))
+    d2_v, d2_u = _second_differences(inv_img, 1), _second_differences(inv_img, 2)
+    # second differences beyond NOISE_K sigmas of this image's noise at each pixel's depth
+    rel_noise = _noise_scale(d2_u, img).astype(np.float32)[:, None, None] * img * np.float32(1e-3)  # sigma / z
+    noise = np.float32(NOISE_K * _SQRT6) * rel_noise
+    # a hole or the border among the three: nothing to check (holes are not grown)
+    shrink = lambda d: np.nan_to_num(np.sign(d) * np.maximum(np.abs(d) - noise, 0)).reshape(n, -1)
+    bend_v, bend_u = shrink(d2_v), shrink(d2_u)  # along each column, along each row
+
+    inside, idx, du, dv = _footprint(src, dst)
+    du, dv = du.astype(np.float32), dv.astype(np.float32)
+    flat = img.reshape(n, -1)
+    c = [flat[:, i] for i in idx]  # corners (v0, u0), (v0, u1), (v1, u0), (v1, u1): (N, HW) each
     with np.errstate(divide="ignore"):
-        out = np.where(ok, np.rint(1.0 / np.where(ok, inv_out, 1.0)), 0.0)
+        inv = [np.where(x > 0, np.float32(1) / x, np.float32(0)) for x in c]
+    lo_mm, hi_mm = (
+        np.minimum(np.minimum(c[0], c[1]), np.minimum(c[2], c[3])),
+        np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3])),
+    )
+    valid = lo_mm > 0
+    all_far = lo_mm >= far_mm
+    on_surface = hi_mm < far_mm
+    lo, hi = (
+        np.minimum(np.minimum(inv[0], inv[1]), np.minimum(inv[2], inv[3])),
+        np.maximum(np.maximum(inv[0], inv[1]), np.maximum(inv[2], inv[3])),
+    )
+    inv_out = ((1 - du) * inv[0] + du * inv[1]) * (1 - dv) + ((1 - du) * inv[2] + du * inv[3]) * dv
+    bv, bu = [bend_v[:, i] for i in idx], [bend_u[:, i] for i in idx]
+    bound = np.maximum(_kink_error(bv[0], bv[2], dv), _kink_error(bv[1], bv[3], dv))
+    bound += np.maximum(_kink_error(bu[0], bu[1], du), _kink_error(bu[2], bu[3], du))
+    with np.errstate(divide="ignore"):
+        depth = 1.0 / np.where(valid, inv_out, 1.0)
+    rn = rel_noise.reshape(n, -1)
+    allow = np.float32(NOISE_K) * np.maximum(np.maximum(rn[:, idx[0]], rn[:, idx[1]]), np.maximum(rn[:, idx[2]], rn[:, idx[3]]))
+    edge_on = hi - lo > (SPAN + allow) * (inv[0] + inv[1] + inv[2] + inv[3]) / 4  # what the noise puts between them
+    # between a surface and the far clip the surface's exit from the range is unknown: the corners'
+    # spread bounds the error, accepted where the noise is larger anyway
+    mixed_ok = ~on_surface & (hi_mm - lo_mm <= ERR_MM + allow * depth)
+    ok = inside & valid & ~edge_on & (all_far | mixed_ok | (on_surface & (bound * depth <= ERR_MM)))
+    out = np.where(ok, np.minimum(np.rint(depth), far_mm), 0.0)
     return out.astype(np.uint16).reshape(*lead, dst.height, dst.width)

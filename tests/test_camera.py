@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dwmp_data.camera import Pinhole, reproject_depth
+from dwmp_data.camera import Pinhole, depth_noise_scale, reproject_depth
 from dwmp_data.episodes import depth_to_mm
 from dwmp_data.errors import UsageError
-from dwmp_data.sim.depth import DepthCamera, DepthConfig, DepthNoise
+from dwmp_data.sim.depth import DepthCamera, DepthConfig, DepthNoise, apply_noise
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import make_scene
 from dwmp_data.spec import DEFAULT_JOINT_POS, DEPTH_FAR
@@ -57,15 +57,41 @@ def test_reprojected_real_depth_matches_the_simulated_camera(family, g1_assets):
     both = (out > 0) & (sim_mm > 0) & (sim_mm < far_mm) & (out < far_mm)
     err = np.abs(out.astype(np.int64) - sim_mm.astype(np.int64))[both]
     assert both.sum() > 0.33 * out.size, both.sum()  # 58 of 90 degrees vertically, less the far clip
-    # Within 1 cm but where a target ray falls between source rays across a crease (a wall's foot:
-    # depth peaks between the samples, and interpolation cuts the peak by up to ~12 mm).
-    assert np.percentile(err, 99) <= 10 and err.max() <= 15, (family, err.max(), np.percentile(err, 99))
+    # Within 1 cm but for the odd pixel on a thin bar's outline whose samples happen to line up with
+    # the surface behind it (no test on the samples can tell; 4 of ~57,000 over 30 frames, RESULTS).
+    assert (err > 10).sum() <= 2 and err.max() <= 40 and np.percentile(err, 99) <= 2, (family, err.max())
     assert err.mean() < 1.0
     # The D435 sees 58 degrees vertically: the 90-degree camera's top and bottom rows lie outside it.
     u, v = D435.project(DepthConfig().camera.rays())
     inside = ((u >= 0) & (u <= D435.width - 1) & (v >= 0) & (v <= D435.height - 1)).reshape(64, 64)
     assert not inside[0].any() and not inside[-1].any() and not (out[~inside]).any()
-    assert (out[inside] > 0).mean() > 0.95  # only depth edges and creases are lost inside its view
+    assert (out[inside] > 0).mean() > 0.88  # only outlines, creases and the far clip's edge are lost
+
+
+@pytest.mark.parametrize("family", ["ceil", "bar"])
+def test_reprojection_keeps_noisy_depth_and_reads_its_noise(family, g1_assets):
+    """A stereo sensor's noise (the simulator's model: sigma 5 mm at 1 m, growing with z squared,
+    with dropouts and holes) is estimated from the image itself and does not read as edges."""
+    real_mm, _ = _views(family, 5, 20)
+    rng = np.random.default_rng(0)
+    clean = real_mm.astype(np.float32) / 1000
+    gauss = DepthNoise(pixel_dropout=0.0, holes_per_frame=0.0)
+    noisy = depth_to_mm(apply_noise(clean, gauss, DEPTH_FAR, rng))
+    assert depth_noise_scale(noisy[None])[0] == pytest.approx(gauss.sigma, rel=0.2)
+    assert depth_noise_scale(real_mm[None])[0] < 0.1 * gauss.sigma  # millimetre rounding only
+    u, v = D435.project(DepthConfig().camera.rays())
+    inside = ((u >= 0) & (u <= D435.width - 1) & (v >= 0) & (v <= D435.height - 1)).reshape(64, 64)
+    ref = reproject_depth(real_mm, D435, DepthConfig().camera)
+    for noise in (gauss, DepthNoise()):
+        noisy = depth_to_mm(apply_noise(clean, noise, DEPTH_FAR, rng))
+        out = reproject_depth(noisy, D435, DepthConfig().camera)
+        kept = (out[inside] > 0).mean()
+        lost = noisy == 0
+        assert kept > 0.9 if not lost.any() else kept > 0.75, (noise, kept)
+        both = (out > 0) & (ref > 0) & (out < DEPTH_FAR * 1000) & (ref < DEPTH_FAR * 1000)
+        rel = (out.astype(np.float64) - ref)[both] / ref[both]
+        z = ref[both] / 1000
+        assert np.median(np.abs(rel / (noise.sigma * z))) < 1.0  # interpolation averages noise down
 
 
 def test_reprojection_marks_holes_and_edges_invalid():
