@@ -8,7 +8,8 @@ image is reprojected into 64x64 (``dwmp_data.camera.reproject_depth``) and compa
 valid and short of the far clip. "Kept" is the share of the 64x64 pixels inside the D435's view that
 come out valid, noise-free and with the simulator's sensor noise (``DepthNoise()``: Gaussian
 growing with z squared, dropouts, holes) on the D435 image. Then one D435 frame vs one dataset frame
-is timed (best of 5 x 300 renders), and the reprojection of one frame::
+and one frame of the D435's field of view at 64x64 are timed (best of 5 x 300 renders, taking
+turns), and the reprojection of one frame::
 
     python benchmarks/camera_reprojection.py [--seeds 3 4] [--frames 3] [--every 20]
 """
@@ -85,17 +86,28 @@ def main() -> None:
                 f"p99 {row['p99_mm']:.1f} mm, kept {row['kept']:.3f} (noisy {row['kept_noisy']:.3f})"
             )
 
-    def best_ms(f, n=300) -> float:
-        best = float("inf")
+    def best_ms(*fs, n=300) -> list[float]:
+        """Best of 5 rounds per function, the functions taking turns (the host drifts)."""
+        best = [float("inf")] * len(fs)
         for _ in range(5):
-            t0 = time.perf_counter()
-            for _ in range(n):
-                f()
-            best = min(best, (time.perf_counter() - t0) / n)
-        return best * 1e3
+            for i, f in enumerate(fs):
+                t0 = time.perf_counter()
+                for _ in range(n):
+                    f()
+                best[i] = min(best[i], (time.perf_counter() - t0) / n)
+        return [b * 1e3 for b in best]
 
-    sim_ms, real_ms = best_ms(lambda: env.camera.render(env.d)), best_ms(lambda: real.render(env.d))
-    reproject_ms = best_ms(lambda: reproject_depth(real_mm, d435, dst), 50)
+    # the D435's field of view at the dataset's 64x64: what a simulator matched to the robot would render
+    matched_cam = Pinhole.centred(64, 64, 87.0, 58.0)
+    matched = DepthCamera(env.camera.world, env.camera.cam_id, DepthConfig(intrinsics=matched_cam, noise=clean))
+    mu, mv = d435.project(matched_cam.rays())
+    matched_inside = float(((mu >= 0) & (mu <= d435.width - 1) & (mv >= 0) & (mv <= d435.height - 1)).mean())
+    matched_kept = float((reproject_depth(real_mm, d435, matched_cam) > 0).mean())
+    sim_ms, real_ms, matched_ms = best_ms(
+        lambda: env.camera.render(env.d), lambda: real.render(env.d), lambda: matched.render(env.d)
+    )
+    print(f"64x64 at 87 x 58 degrees: {matched_ms:.3f} ms; inside the D435's view {matched_inside:.3f}, kept {matched_kept:.3f}")
+    (reproject_ms,) = best_ms(lambda: reproject_depth(real_mm, d435, dst), n=50)
     print(
         f"render: 64x64 {sim_ms:.3f} ms, D435 106x60 {real_ms:.3f} ms ({real_ms / sim_ms:.2f}x); reproject {reproject_ms:.2f} ms"
     )
@@ -106,7 +118,8 @@ def main() -> None:
         {
             "source_camera": vars(d435),
             "rows": rows,
-            "render_ms": {"dataset_64x64": sim_ms, "d435_106x60": real_ms},
+            "render_ms": {"dataset_64x64": sim_ms, "d435_106x60": real_ms, "d435_fov_64x64": matched_ms},
+            "d435_fov_64x64": {"inside": matched_inside, "kept": matched_kept},
             "reproject_ms": reproject_ms,
             "target_mm": TARGET_MM,
         },

@@ -3,7 +3,9 @@
 The log is written here with the real mcap ROS 2 writer (CDR, standard message definitions), as a
 G1 deployment records it: sensor_msgs/JointState at 500 Hz (29 joints with velocities and
 efforts), sensor_msgs/Imu at 200 Hz, nav_msgs/Odometry at 100 Hz and 16UC1 depth at 30 Hz (a
-smooth floor-and-obstacle scene with sensor noise and holes), zstd chunks. The import is then
+smooth floor-and-obstacle scene with sensor noise and holes) with its sensor_msgs/CameraInfo (a
+D435's 87 x 58 degrees at the chosen size), zstd chunks; the importer reprojects every image into
+the dataset's 64x64 camera. The import is then
 timed end to end in this process — conversion onto the 50 Hz wire format and writing the LeRobot
 dataset through the collector's EpisodeWriter — with lerobot already imported (its import is a
 fixed ~3 s per process, reported separately). The conversion alone is timed on a second run.
@@ -24,6 +26,7 @@ from pathlib import Path
 import _record
 import numpy as np
 
+from dwmp_data.camera import Pinhole
 from dwmp_data.mcap_io import geometry as geo
 from dwmp_data.mcap_io.ros2_import import ImportOptions, convert_log, import_logs
 from dwmp_data.mcap_io.ros2_msgs import Ros2LogWriter
@@ -54,6 +57,7 @@ def write_log(path: Path, seconds: float, depth_size: tuple[int, int], t0_ns: in
         events += [(t0_ns + offset + (i * 1_000_000_000) // hz, role) for i in range(n)]
     events.sort()
     w_img, h_img = depth_size
+    camera = Pinhole.centred(w_img, h_img, 87.0, 58.0)
     phases = np.linspace(0, math.pi, len(JOINT_NAMES))
     with Ros2LogWriter(path) as log:
         for t_ns, role in events:
@@ -74,13 +78,14 @@ def write_log(path: Path, seconds: float, depth_size: tuple[int, int], t0_ns: in
                 )
             else:
                 log.image("/camera/depth/image_rect_raw", t_ns, depth_frame(rng, h_img, w_img, s))
+                log.camera_info("/camera/depth/camera_info", t_ns, camera)
     return {role: int(seconds * hz) for role, hz in RATES.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=120.0, help="length of the synthetic log")
-    ap.add_argument("--depth-size", default="106x60", help="depth image WxH in the log (resized to 64x64 on import)")
+    ap.add_argument("--depth-size", default="106x60", help="depth image WxH in the log (reprojected to 64x64 on import)")
     _record.add_results_arg(ap, "mcap_import_speed")
     args = ap.parse_args()
     clock = _record.start()

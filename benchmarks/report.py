@@ -606,6 +606,15 @@ def _camera_reprojection(r: dict, args: dict) -> list[str]:
         f"Render per camera frame: dataset 64x64 {ms['dataset_64x64']:.3f} ms, D435 {ms['d435_106x60']:.3f} ms "
         f"({ms['d435_106x60'] / ms['dataset_64x64']:.2f}x; best of 5 x 300)"
         + (f"; reprojection {r['reproject_ms']:.2f} ms per frame." if "reproject_ms" in r else "."),
+        *(
+            [
+                f"The D435's 87 x 58 degrees at 64x64 instead: render {ms['d435_fov_64x64']:.3f} ms "
+                f"({ms['d435_fov_64x64'] / ms['dataset_64x64']:.2f}x), {r['d435_fov_64x64']['inside']:.0%} of its pixels inside the "
+                f"D435's view, {r['d435_fov_64x64']['kept']:.0%} kept after reprojection (last frame)."
+            ]
+            if "d435_fov_64x64" in r
+            else []
+        ),
         f"Target ≤ {r['target_mm']} mm: **{verdict(p99, r['target_mm'], at_least=False)} at the 99th percentile ({p99:.1f} mm)**; "
         f"{over} of {num(n)} pixels ({over / n:.3%}) over it, max {max(x['max_mm'] for x in r['rows'])} mm.",
     ]

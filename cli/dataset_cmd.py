@@ -109,6 +109,14 @@ def _episode(path: Path, episode: int, as_json: bool) -> None:
     if rec is not None:
         found = ", ".join(f"{r} {t[0] if isinstance(t, list) else t}" for r, t in rec["map"]["topics"].items() if t)
         out.print(f"imported from topics: {found}", highlight=False)
+        cam = rec.get("depth_camera")
+        if cam is not None:
+            k = cam["intrinsics"]
+            out.print(
+                f"depth camera: {k['width']}x{k['height']} fx {k['fx']:.1f} fy {k['fy']:.1f} cx {k['cx']:.1f} cy {k['cy']:.1f} "
+                f"from {cam['from']}, reprojected into the dataset's camera",
+                highlight=False,
+            )
         st = substitutions_table({k: {v: 1} for k, v in rec.get("substitutions", {}).items()})
         if st is not None:
             out.print(st)

@@ -12,7 +12,7 @@ from dwmp_data.errors import ExistsError, UsageError
 from dwmp_data.lerobot_io import check_schema, dataset_dir
 from dwmp_data.locks import writable_file
 from dwmp_data.mcap_io.foxglove_export import export_episode, read_dataset_episode
-from dwmp_data.mcap_io.ros2_import import ImportOptions, import_logs
+from dwmp_data.mcap_io.ros2_import import DATASET_CAMERA, ImportOptions, import_logs
 from dwmp_data.mcap_io.topic_map import dump_map, load_map
 from dwmp_data.spec import CONTROL_HZ
 
@@ -106,7 +106,14 @@ def import_mcap_command(
         found = ", ".join(
             f"{r} {t}" + ("" if how in ("map", "default name") else f" ({how})") for r, (t, how) in lc.topics.items()
         )
-        console.print(f"  topics: {found}", highlight=False)
+        console.print(f"  topics: {found}" + ("" if lc.map_source == "defaults" else f" (map: {lc.map_source})"), highlight=False)
+        if lc.camera is not None:
+            cam, how = lc.camera
+            console.print(
+                f"  depth: {cam.width}x{cam.height} (fx {cam.fx:.1f}, fy {cam.fy:.1f}) from {how}, "
+                f"reprojected into the dataset's {DATASET_CAMERA.width}x{DATASET_CAMERA.height} camera",
+                highlight=False,
+            )
         for slot, source in lc.substitutions.items():
             console.print(f"  substituted: {slot} <- {source}", highlight=False)
         for note in lc.notes:

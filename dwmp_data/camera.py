@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,12 +139,13 @@ def depth_noise_scale(depth_mm: np.ndarray, far_mm: int = FAR_MM) -> np.ndarray:
 
 
 def _noise_scale(d2_rows: np.ndarray, img: np.ndarray) -> np.ndarray:
-    out = np.zeros(len(img))
-    for n in range(len(img)):
-        taken = np.isfinite(d2_rows[n]) & (d2_rows[n] < BLIND)
-        if taken.any():
-            out[n] = np.median(np.abs(d2_rows[n][taken]) / (img[n][taken] * 1e-3)) / (0.6745 * _SQRT6)
-    return out
+    n = len(img)
+    taken = np.isfinite(d2_rows) & (d2_rows < BLIND)
+    r = np.where(taken, np.abs(d2_rows) / np.maximum(img * np.float32(1e-3), np.float32(1e-3)), np.inf).reshape(n, -1)
+    r.sort(axis=1)  # one vectorised sort instead of a median per image; unreadable ones (inf) last
+    k = taken.reshape(n, -1).sum(1)
+    med = r[np.arange(n), np.maximum(k - 1, 0) // 2]
+    return np.where(k > 0, med / (0.6745 * _SQRT6), 0.0)
 
 
 @functools.lru_cache(maxsize=8)
@@ -163,6 +166,11 @@ def _footprint(src: Pinhole, dst: Pinhole):
     return inside, corners, du, dv
 
 
+#: Images reprojected at once: the working arrays of a batch stay in the CPU's cache (a whole log
+#: at once is 3x slower per image).
+BATCH = 16
+
+
 def reproject_depth(depth_mm: np.ndarray, src: Pinhole, dst: Pinhole, far_mm: int = FAR_MM) -> np.ndarray:
     """uint16 millimetre depth (..., src.height, src.width) seen through ``src`` -> the same scene
     through ``dst`` (same optical centre and axes): inverse depth interpolated bilinearly where that
@@ -174,7 +182,18 @@ def reproject_depth(depth_mm: np.ndarray, src: Pinhole, dst: Pinhole, far_mm: in
     if src == dst:
         return depth_mm.copy()
     lead = depth_mm.shape[:-2]
-    img = depth_mm.reshape(-1, src.height, src.width).astype(np.float32)  # 1e-7 relative: ample for mm
+    flat = depth_mm.reshape(-1, src.height, src.width)
+    batches = [flat[i : i + BATCH] for i in range(0, max(len(flat), 1), BATCH)]
+    if len(batches) > 1 and (os.cpu_count() or 1) > 1:  # numpy releases the GIL in its loops
+        with ThreadPoolExecutor(min(len(batches), os.cpu_count() or 1)) as pool:
+            out = list(pool.map(lambda b: _reproject(b, src, dst, far_mm), batches))
+    else:
+        out = [_reproject(b, src, dst, far_mm) for b in batches]
+    return np.concatenate(out).reshape(*lead, dst.height, dst.width)
+
+
+def _reproject(depth_mm: np.ndarray, src: Pinhole, dst: Pinhole, far_mm: int) -> np.ndarray:
+    img = depth_mm.astype(np.float32)  # 1e-7 relative: ample for millimetres
     n = len(img)
     surf_img = (img > 0) & (img < far_mm)
     with np.errstate(divide="ignore"):
@@ -218,4 +237,4 @@ def reproject_depth(depth_mm: np.ndarray, src: Pinhole, dst: Pinhole, far_mm: in
     mixed_ok = ~on_surface & (hi_mm - lo_mm <= ERR_MM + allow * depth)
     ok = inside & valid & ~edge_on & (all_far | mixed_ok | (on_surface & (bound * depth <= ERR_MM)))
     out = np.where(ok, np.minimum(np.rint(depth), far_mm), 0.0)
-    return out.astype(np.uint16).reshape(*lead, dst.height, dst.width)
+    return out.astype(np.uint16).reshape(n, dst.height, dst.width)

@@ -16,10 +16,13 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
+from dwmp_data.camera import Pinhole
+from dwmp_data.episodes import import_record
 from dwmp_data.mcap_io import geometry as geo
 from dwmp_data.mcap_io.ros2_import import ImportOptions, convert_log, import_logs
 from dwmp_data.mcap_io.ros2_msgs import Ros2LogWriter
 from dwmp_data.mcap_io.topic_map import TopicMap, load_map, parse_map
+from dwmp_data.sim.depth import DepthConfig
 from dwmp_data.spec import ACTION, DEPTH_FAR, DEPTH_SHAPE, JOINT_NAMES, PRIVILEGED, STATE, TARGET
 
 GRID = 20_000_000  # ns between dataset frames
@@ -27,6 +30,7 @@ T0 = 1_700_000_000_012_345_678  # log start, off the grid
 FIRST_TICK = -(-T0 // GRID) * GRID
 CMD_DELAY = 3_000_000  # the controller publishes its targets 3 ms after each tick
 DEPTH_TOPIC = "/camera/depth/image_rect_raw"
+CAMERA_INFO_TOPIC = "/camera/depth/camera_info"
 CLI = [sys.executable, "-m", "cli.main"]
 
 
@@ -77,7 +81,8 @@ class LogSpec:
     names: tuple = JOINT_NAMES
     gap: tuple | None = None  # (start s, length s): every stream silent
     depth_encoding: str = "16UC1"
-    depth_shape: tuple = (48, 80)  # not 64x64: the importer resizes
+    depth_shape: tuple = (48, 80)  # not 64x64: the importer reprojects it through its camera_info
+    camera_info: bool = True
     imu_orientation: bool = True
     joint_velocity: bool = True
     command: bool = True
@@ -87,6 +92,12 @@ class LogSpec:
 
 STARTS = {"joints": 0, "imu": 1_000_000, "odom": 3_000_000, "depth": 4_000_000, "target": 500_000}
 PERIODS = {"joints": 2_000_000, "imu": 5_000_000, "odom": 10_000_000, "depth": 33_333_333}
+
+
+def log_camera(spec: LogSpec) -> Pinhole:
+    """The logged camera: 90 degrees across, square pixels (so 62 degrees high at 48x80)."""
+    h, w = spec.depth_shape
+    return Pinhole.centred(w, h, 90.0)
 
 
 def cmd_index(t: int) -> int:
@@ -135,6 +146,8 @@ def write_log(path: Path, spec: LogSpec = LogSpec(), sig: Signals = Signals()) -
                 else:
                     img = np.full(spec.depth_shape, v, np.uint16)
                 w.image(DEPTH_TOPIC, t, img, encoding=None if spec.depth_encoding in ("16UC1", "32FC1") else spec.depth_encoding)
+                if spec.camera_info:
+                    w.camera_info(CAMERA_INFO_TOPIC, t, log_camera(spec))
             elif kind == "command":
                 w.joint_state("/joint_command", t, spec.names, sig.command(cmd_index(t)))
             elif kind == "target":
@@ -186,11 +199,19 @@ def test_resampled_values_match_the_signals_the_log_was_written_from(base_log):
     )
     np.testing.assert_allclose(TARGET.get(ep.target, "target_h"), want_h, atol=1e-5)
     np.testing.assert_allclose(PRIVILEGED.get(ep.privileged, "target_w"), sig.target(s), atol=1e-6)
-    # depth: the latest camera frame at or before each tick, resized 48x80 -> 64x64
+    # depth: the latest camera frame at or before each tick, reprojected 48x80 -> 64x64 through the
+    # logged camera_info: a wall facing the camera (one z-depth) stays one z-depth where the logged
+    # camera sees (its 62 degrees of the dataset's 90 vertically), and is invalid beyond
     assert ep.depth_mm.shape == (len(s), *DEPTH_SHAPE)
     latest = np.searchsorted(np.array(st["depth"]), ticks, side="right") - 1
-    np.testing.assert_array_equal(ep.depth_mm[:, 10, 10], [depth_value(i) for i in latest])
-    assert (ep.depth_mm == ep.depth_mm[:, :1, :1]).all()
+    np.testing.assert_array_equal(ep.depth_mm[:, 32, 32], [depth_value(i) for i in latest])
+    seen = (ep.depth_mm > 0).all(0)
+    assert seen[32].all() and not seen[0].any() and not seen[-1].any()  # 90 degrees across, 62 high
+    assert 0.55 < seen.mean() < 0.75  # 2 atan(24 / 40) = 62 degrees: 38 or so of the 64 rows
+    assert (ep.depth_mm[:, seen] == ep.depth_mm[:, 32:33, 32]).all()
+    rec = import_record(ep.meta.settings)
+    assert rec["depth_camera"]["intrinsics"] == vars(log_camera(LogSpec()))
+    assert rec["depth_camera"]["from"] == f"{CAMERA_INFO_TOPIC} (beside the depth topic)"
     # actions: the command in force at the end of each step; prev_action the one just before it
     cmd_t = np.array(st["command"])
     k_act = np.searchsorted(cmd_t, ticks + GRID - 1, side="right") - 1
@@ -435,7 +456,8 @@ def test_cli_import_writes_a_valid_dataset_and_refuses_to_overwrite(base_log, tm
 
 # ------------------------------------------------------------------ export, round trip, Rerun
 EXPORT_MAP = (
-    "topics: {joint_states: /joint_states, command: /joint_targets, odometry: /odom, depth: /depth, target: /target, imu: null}\n"
+    "topics: {joint_states: /joint_states, command: /joint_targets, odometry: /odom, depth: /depth, target: /target, imu: null,"
+    " camera_info: /depth/camera_info}\n"
 )
 
 
@@ -518,15 +540,22 @@ def test_export_holds_the_dataset_episode_in_foxglove_schemas(exported):
     np.testing.assert_allclose([sp.x, sp.y, sp.z], scene.target, atol=1e-6)
     meta = msgs["__metadata"][0]
     assert meta.name == "dwmp.episode" and meta.metadata["family"] == ep.meta.family
+    assert msgs["__metadata"][1].name == "dwmp.import_map" and "imu: null" in msgs["__metadata"][1].metadata["yaml"]
 
 
-def test_export_then_import_gives_the_episode_back(exported, tmp_path):
+@pytest.mark.parametrize("how", ["no map", "hand-written map"])
+def test_export_then_import_gives_the_episode_back(exported, tmp_path, how):
+    """Round trip with no --map: the export carries the map that reads it back (dwmp.import_map)."""
     ep, res, _ = exported
     mp = tmp_path / "map.yaml"
     mp.write_text(EXPORT_MAP)
-    back = convert_log(res.path, load_map(mp))
+    back = convert_log(res.path, TopicMap() if how == "no map" else load_map(mp))
     assert len(back.episodes) == 1 and back.notes == []
     got = back.episodes[0]
+    rec = import_record(got.meta.settings)
+    assert rec["depth_camera"]["intrinsics"] == vars(DepthConfig().camera)  # 64x64 in, nothing reprojected
+    assert rec["found_by"]["camera_info"] == "map" and rec["found_by"]["command"] == "map"
+    assert rec["substitutions"]["ang_vel_b"].startswith("odometry /odom (imu switched off")
     assert len(got) == len(ep) and got.meta.seed == 0
     for block in ("joint_pos", "joint_vel", "lin_vel_b", "ang_vel_b", "prev_action"):
         np.testing.assert_array_equal(STATE.get(got.state, block), STATE.get(ep.state, block), err_msg=block)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from test_mcap import GRID, T0, Signals, invoke
 
+from dwmp_data.camera import Pinhole
 from dwmp_data.episodes import import_record
 from dwmp_data.mcap_io.ros2_import import convert_log
 from dwmp_data.mcap_io.ros2_msgs import Ros2LogWriter
@@ -45,7 +46,7 @@ def write_stack(
                 w.odometry(topic, t, sig.pos(s), sig.q(s), sig.v_body, (0.0, 0.0, 0.0))  # leg odometry: no rates
             elif role == "depth":
                 w.image(topic, t, np.full((48, 80), 800, np.uint16))
-                w.camera_info(topic.rsplit("/", 1)[0] + "/camera_info", t, 48, 80)
+                w.camera_info(topic.rsplit("/", 1)[0] + "/camera_info", t, Pinhole.centred(80, 48, 90.0))
     return path
 
 
@@ -64,8 +65,9 @@ def dwmp_log(tmp_path_factory):
 def test_a_unitree_ros2_log_imports_without_a_map_as_with_the_preset(tmp_path, dwmp_log):
     log = write_stack(tmp_path / "unitree.mcap", UNITREE)
     auto = convert_log(log, TopicMap())
-    assert {r: t for r, (t, _) in auto.topics.items()} == UNITREE
-    assert {how for _, how in auto.topics.values()} == {"known name", "default name"}  # depth's name is the default
+    camera_info = "/camera/depth/camera_info"
+    assert {r: t for r, (t, _) in auto.topics.items()} == {**UNITREE, "camera_info": camera_info}
+    assert {how for _, how in auto.topics.values()} == {"known name", "default name", "beside the depth topic"}
     preset = convert_log(log, load_map("unitree-ros2"))
     same = convert_log(dwmp_log, TopicMap())  # the same signals under dwmp's own names
     for a, b, c in zip(auto.episodes, preset.episodes, same.episodes, strict=True):
@@ -82,7 +84,8 @@ def test_realsense_depth_topics_are_found_beside_their_camera_info(tmp_path, dep
     log = write_stack(tmp_path / "rs.mcap", {**DWMP, "depth": depth})
     for tm in (TopicMap(), load_map("realsense")):
         conv = convert_log(log, tm)
-        assert conv.topics["depth"][0] == depth and conv.episodes[0].depth_mm[0, 0, 0] == 800
+        assert conv.topics["depth"][0] == depth and (conv.episodes[0].depth_mm[:, 32, 32] == 800).all()
+        assert conv.topics["camera_info"] == (depth.rsplit("/", 1)[0] + "/camera_info", "beside the depth topic")
 
 
 def test_roles_are_matched_by_type_when_no_known_name_is_present(tmp_path):

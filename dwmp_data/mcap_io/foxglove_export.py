@@ -35,7 +35,8 @@ image's calibration. Each schema is registered once, however many topics use it.
 The scene comes from the obstacle primitives stored in every frame (``observation.privileged``):
 boxes as cubes (size = 2 × half extents), cylinders (axis along the obstacle's y) as Foxglove
 cylinders, whose axis is z, turned by 90° about x. A metadata record ``dwmp.episode`` carries the
-episode's metadata. ``dwmp import-mcap`` reads these topics back (see tests for the map).
+episode's metadata; ``dwmp.import_map`` the topic map (:data:`IMPORT_MAP`) with which ``dwmp
+import-mcap`` reads the file back when no ``--map`` is given.
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ from mcap_protobuf.schema import register_schema
 from dwmp_data.episodes import EpisodeData, EpisodeMeta
 from dwmp_data.errors import ExistsError, UsageError
 from dwmp_data.mcap_io import geometry as geo
+from dwmp_data.mcap_io.topic_map import FILE_MAP_RECORD
 from dwmp_data.sampler import read_dataset_episode  # noqa: F401  (re-exported: export-mcap reads through it)
 from dwmp_data.sim.depth import DepthConfig
 from dwmp_data.sim.robot import CAMERA_POS, camera_quat, replay_kinematics
@@ -82,6 +84,20 @@ from dwmp_data.spec import CONTROL_HZ, JOINT_NAMES, PRIVILEGED, STATE
 PERIOD_NS = 1_000_000_000 // CONTROL_HZ
 WORLD, BASE, TORSO, CAMERA = "world", "pelvis", "torso_link", "depth_camera"
 DEPTH_TOPIC, CALIBRATION_TOPIC = "/depth", "/depth/camera_info"
+#: How ``dwmp import-mcap`` reads this file back (stored in it as :data:`FILE_MAP_RECORD`): no IMU
+#: is exported, so the base orientation and rates come from ``/odom`` (the simulator's own).
+IMPORT_MAP = f"""\
+topics:
+  joint_states: /joint_states
+  command: /joint_targets
+  odometry: /odom
+  imu: null
+  depth: {DEPTH_TOPIC}
+  camera_info: {CALIBRATION_TOPIC}
+  target: /target
+odometry_twist_frame: child
+target_frame: world
+"""
 #: MuJoCo camera axes (x right, y up, z back) -> optical axes (x right, y down, z forward): 180° about x.
 OPTICAL_IN_MUJOCO = np.array([0.0, 1.0, 0.0, 0.0])
 OBSTACLE_RGBA = (0.85, 0.45, 0.2, 0.85)
@@ -278,6 +294,7 @@ def export_episode(
                 counts[topic] = counts.get(topic, 0) + 1
 
             w.add_metadata("dwmp.episode", {k: str(v) for k, v in {**vars(ep.meta), "source": source}.items()})
+            w.add_metadata(FILE_MAP_RECORD, {"yaml": IMPORT_MAP})
             ts0 = _stamp(t0)
             put("/scene", SceneUpdate(entities=scene_entities(ep, ts0)), t0)
             for t in range(T):

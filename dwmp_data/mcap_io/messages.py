@@ -25,7 +25,7 @@ from mcap.records import Channel, Schema
 
 from dwmp_data.errors import DatasetError
 from dwmp_data.mcap_io.topic_map import TopicMap, schema_key
-from dwmp_data.spec import DEPTH_FAR, DEPTH_SHAPE, NUM_JOINTS
+from dwmp_data.spec import DEPTH_FAR, NUM_JOINTS
 
 FAR_MM = int(round(DEPTH_FAR * 1000))
 CDR_DATA = 4  # CDR payload starts after the 4-byte encapsulation header
@@ -90,7 +90,7 @@ class JointIndexer:
 
 
 def depth_image_mm(height: int, width: int, encoding: str, bigendian: bool, step: int, data: bytes, topic: str) -> np.ndarray:
-    """A depth image message's pixels as uint16 millimetres at ``DEPTH_SHAPE`` (0 = invalid)."""
+    """A depth image message's pixels as uint16 millimetres at its own size (0 = invalid)."""
     kinds = {"16uc1": "u2", "mono16": "u2", "32fc1": "f4"}
     if encoding.lower() not in kinds:
         raise DatasetError(f"{topic}: image encoding {encoding!r} is not a depth image; dwmp reads 16UC1 (mm) and 32FC1 (m)")
@@ -104,12 +104,23 @@ def depth_image_mm(height: int, width: int, encoding: str, bigendian: bool, step
         img = np.where(ok, np.rint(np.minimum(np.where(ok, m, 0.0), DEPTH_FAR) * 1000), 0).astype(np.uint16)
     else:
         img = np.minimum(img, FAR_MM).astype(np.uint16)
-    H, W = DEPTH_SHAPE
-    if img.shape != (H, W):  # nearest neighbour: never mixes an invalid 0 into a valid pixel
-        rows = ((np.arange(H) + 0.5) * height / H).astype(np.intp)
-        cols = ((np.arange(W) + 0.5) * width / W).astype(np.intp)
-        img = img[np.ix_(rows, cols)]
     return np.ascontiguousarray(img)
+
+
+def camera_values(width, height, k, d, model: str, binning: tuple[int, int], roi_wh: tuple[int, int], topic: str) -> np.ndarray:
+    """A calibration message as (width, height, fx, fy, cx, cy); refuses what dwmp cannot reproject
+    (distorted images: dwmp takes rectified depth, such as a driver's ``image_rect_raw``)."""
+    if any(abs(float(x)) > 1e-9 for x in d):
+        raise DatasetError(
+            f"{topic}: the depth camera has distortion ({model}: {[round(float(x), 6) for x in d]}); dwmp reprojects "
+            "rectified depth only: record the rectified image (image_rect_raw) and its camera_info"
+        )
+    if max(binning) > 1 or (roi_wh != (0, 0) and roi_wh != (width, height)):
+        raise DatasetError(f"{topic}: binned or cropped calibrations (binning {binning}, roi {roi_wh}) are not supported")
+    if len(k) != 9:
+        raise DatasetError(f"{topic}: camera matrix k must hold 9 numbers, got {len(k)}")
+    k = np.asarray(k, np.float64).reshape(3, 3)
+    return np.array([width, height, k[0, 0], k[1, 1], k[0, 2], k[1, 2]], np.float64)
 
 
 def _xyz(v) -> list[float]:
@@ -190,6 +201,12 @@ def role_values(role: str, key: str, topic: str, tm: TopicMap) -> tuple[Callable
         return None, lambda m: depth_image_mm(m.height, m.width, m.encoding, bool(m.is_bigendian), m.step, m.data, topic)
     if key == "foxglove.RawImage":
         return None, lambda m: depth_image_mm(m.height, m.width, m.encoding, False, m.step, m.data, topic)
+    if key == "sensor_msgs/CameraInfo":
+        return None, lambda m: camera_values(
+            m.width, m.height, m.k, m.d, m.distortion_model, (m.binning_x, m.binning_y), (m.roi.width, m.roi.height), topic
+        )
+    if key == "foxglove.CameraCalibration":
+        return None, lambda m: camera_values(m.width, m.height, m.K, m.D, m.distortion_model, (0, 0), (0, 0), topic)
     if key in ("geometry_msgs/PointStamped", "foxglove.Point3InFrame"):
         return None, lambda m: np.array(_xyz(m.point))
     raise DatasetError(f"{topic}: no reader for {key} as {role}")

@@ -120,6 +120,16 @@ class McapSource:
                 if on_progress is not None and n % PROGRESS_EVERY == 0:
                     on_progress(f.tell(), self.size)
 
+    def metadata(self, name: str) -> dict[str, str] | None:
+        """The first metadata record called ``name`` (a sound file's summary indexes them), or None."""
+        if not self.sound:
+            return None
+        with open(self.path, "rb") as f:
+            try:
+                return next((dict(m.metadata) for m in SeekingReader(f).iter_metadata() if m.name == name), None)
+            except (*READ_ERRORS, OSError):
+                return None
+
     def topic_table(self) -> list[str]:
         """``topic (type)`` of every channel seen, for error messages (no brackets: rich reads them as markup)."""
         out = []

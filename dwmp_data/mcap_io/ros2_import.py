@@ -13,8 +13,12 @@ Resampling, per frame time ``t``:
   anti-alias filter is applied (the 50 Hz controller samples the same way).
 - depth: zero-order hold at the camera's own rate (the latest image at or before ``t``), as the
   simulator holds its 10 Hz camera; 16UC1 is millimetres, 32FC1 metres (NaN/inf/<= 0 -> 0 =
-  invalid); values beyond ``DEPTH_FAR`` read ``DEPTH_FAR`` (as a simulated ray that hits nothing);
-  other sizes are resized to ``DEPTH_SHAPE`` by nearest neighbour (no mixing of invalid pixels).
+  invalid); values beyond ``DEPTH_FAR`` read ``DEPTH_FAR`` (as a simulated ray that hits nothing).
+  Every image is reprojected (:func:`~dwmp_data.camera.reproject_depth`) from its own camera into
+  :data:`DATASET_CAMERA`, the simulator's: the camera from the map's ``depth_intrinsics``, else the
+  log's camera_info (one calibration for the whole log, rectified), else, for images already at
+  the dataset's size, the dataset camera itself (a recorded substitution); anything else is an
+  error. The camera used is recorded in each episode (``import.depth_camera``).
 - command (optional JointState of PD targets): zero-order hold. ``action[t]`` is the target in force
   at the end of step t (the latest command stamped before ``t + 20 ms``), ``prev_action[t]`` the one
   in force just before ``t``; before the first command both hold the measured joint positions.
@@ -59,13 +63,25 @@ from pathlib import Path
 import numpy as np
 from mcap.records import Channel, Message, Schema
 
+from dwmp_data.camera import Pinhole, reproject_depth
 from dwmp_data.episodes import IMPORT_KEY, EpisodeData, EpisodeMeta, import_record
 from dwmp_data.errors import DatasetError, ExistsError, MissingError, UsageError
 from dwmp_data.lerobot_io import EpisodeWriter, check_schema
 from dwmp_data.mcap_io import geometry as geo
-from dwmp_data.mcap_io.messages import ChannelReader
+from dwmp_data.mcap_io.messages import CDR_DATA, STAMP_END, ChannelReader
 from dwmp_data.mcap_io.reader import Damage, McapSource
-from dwmp_data.mcap_io.topic_map import REQUIRED, ROLE_TYPES, ROLES, Resolution, TopicMap, resolve_topics, schema_key
+from dwmp_data.mcap_io.topic_map import (
+    FILE_MAP_RECORD,
+    REQUIRED,
+    ROLE_TYPES,
+    ROLES,
+    Resolution,
+    TopicMap,
+    read_map_text,
+    resolve_topics,
+    schema_key,
+)
+from dwmp_data.sim.depth import DepthConfig
 from dwmp_data.spec import ACTION, CONTROL_HZ, DEPTH_SHAPE, MAX_PRIMITIVES, NUM_JOINTS, PRIVILEGED, STATE, TARGET
 
 PERIOD_NS = 1_000_000_000 // CONTROL_HZ
@@ -80,7 +96,11 @@ RESAMPLING = {
     "depth": (HOLD, 0),
     "target": (HOLD, 0),
     "command": (HOLD, PERIOD_NS - 1),
+    "camera_info": (HOLD, 0),
 }
+#: The camera every dataset's depth is seen through (the simulator's default): real depth is
+#: reprojected into it.
+DATASET_CAMERA = DepthConfig().camera
 SUPPORTED_ENCODINGS = {("cdr", "ros2msg"), ("protobuf", "protobuf")}
 REAL = dict(family="real", split="real", outcome="logged")
 
@@ -158,11 +178,14 @@ class Stream:
     went_back: bool = False
     readers: dict[int, ChannelReader] = field(default_factory=dict)
     _prev: tuple | None = None  # (t, reader, data, value or None, kept)
+    _calibrations: set = field(default_factory=set)  # camera_info: the distinct messages seen
 
     def __post_init__(self):
         self.kind, self.offset = RESAMPLING[self.role]
 
     def push(self, msg: Message) -> None:
+        if self.role == "camera_info":
+            return self._push_calibration(msg)
         rd = self.readers[msg.channel_id]
         value = None
         if rd.seen == 0:
@@ -192,6 +215,22 @@ class Stream:
                 kept = True
         self._prev = (t, rd, msg.data, value, kept)
 
+    def _push_calibration(self, msg: Message) -> None:
+        """Every stamp, but a calibration decoded only when its bytes (the stamp aside) change: a
+        driver repeats one calibration with every image."""
+        rd = self.readers[msg.channel_id]
+        if rd.seen == 0:
+            t, value = rd.first(msg.data, msg.log_time)
+        else:
+            t, value = rd.stamp(msg.data, msg.log_time), None
+        key = (msg.channel_id, msg.data[:CDR_DATA] + msg.data[STAMP_END:] if rd.mode in ("cdr", "log") else msg.data)
+        if t is None:
+            t, value = rd.decode_stamped(msg.data)
+        self.stamps.append(t)
+        if key not in self._calibrations:
+            self._calibrations.add(key)
+            self._keep(t, value if value is not None else rd.value(msg.data))
+
     def _keep(self, t: int, value) -> None:
         self.kept_t.append(t)
         self.kept_v.append(value)
@@ -208,7 +247,11 @@ class Stream:
         t = t[order]
         first = np.r_[True, t[1:] != t[:-1]] if len(t) else np.zeros(0, bool)
         self.t = t[first]
-        self.v = np.stack([self.kept_v[i] for i in order[first]]) if len(self.t) else None
+        kept = [self.kept_v[i] for i in order[first]]
+        shapes = sorted({np.shape(v) for v in kept})
+        if len(shapes) > 1:
+            raise DatasetError(f"{self.topic}: messages change shape during the log ({' and '.join(map(str, shapes[:2]))})")
+        self.v = np.stack(kept) if len(self.t) else None
         self.kept_v = []
         return self
 
@@ -223,6 +266,8 @@ class LogConversion:
     damage: Damage | None
     messages: dict[str, int]  # role -> messages read
     topics: dict[str, tuple[str, str]] = field(default_factory=dict)  # role -> (topic, how it was found)
+    map_source: str = "defaults"  # where the map came from (TopicMap.source)
+    camera: tuple[Pinhole, str] | None = None  # the depth camera reprojected from, and where it came from
 
     @property
     def substitutions(self) -> dict[str, str]:
@@ -260,9 +305,9 @@ def find_topics(src: McapSource, tm: TopicMap) -> Resolution:
     try:
         res = resolve_topics(tm, present)
     except DatasetError as e:
-        where = "the intact part of the log" if src.damage else "the log"
+        where = "The intact part of the log" if src.damage else "The log"
         have = "; ".join(src.topic_table()) or "no topics"
-        raise DatasetError(f"{src.path}: {e} {where} has: {have}") from None
+        raise DatasetError(f"{src.path}: {e}. {where} has: {have}") from None
     for ch in src.channels.values():
         role = res.tm.role_of(ch.topic)
         if role:
@@ -316,6 +361,10 @@ def convert_log(
     if not src.have_summary:  # no summary: the channels are known only once the records are read
         for _ in src.records():
             pass
+    if tm.source == "defaults":  # no --map: a dwmp export carries the map that reads it back
+        own = src.metadata(FILE_MAP_RECORD)
+        if own and "yaml" in own:
+            tm = read_map_text(own["yaml"], f"{src.path} ({FILE_MAP_RECORD})")
     found = find_topics(src, tm)  # fail before decoding a single message
     wanted, tm = tm, found.tm
     notes = [f"no {' or '.join(wanted.topics[r])} ({r}) in the log: {_ABSENT[r]}" for r in found.absent]
@@ -343,6 +392,10 @@ def convert_log(
             "target_frame: world needs odometry for the base pose; map an odometry topic or set target_frame: heading"
         )
 
+    camera = depth_camera(streams, tm, found.found_by, src.path)
+    if camera is not None:
+        streams["depth"].v = reproject_depth(streams["depth"].v, camera[0], DATASET_CAMERA)
+
     max_gap = int(round(opts.max_gap_s * 1e9))
     valid: list[tuple[int, int]] | None = None
     for role in GAP_CHECKED:
@@ -352,7 +405,7 @@ def convert_log(
     pieces = _pieces(valid or [], opts)
     min_frames = max(1, int(round(opts.min_episode_s * CONTROL_HZ)))
     keep = [p for p in pieces if len(p) >= min_frames]
-    episodes = [build_episode(streams, ticks, tm, Path(path).name, found.found_by) for ticks in keep]
+    episodes = [build_episode(streams, ticks, tm, Path(path).name, found.found_by, camera) for ticks in keep]
     return LogConversion(
         Path(path),
         episodes,
@@ -361,7 +414,46 @@ def convert_log(
         src.damage,
         {r: len(s.stamps) for r, s in streams.items()},
         {r: (tm.topic(r), how) for r, how in found.found_by.items()},
+        tm.source,
+        camera,
     )
+
+
+def depth_camera(streams: dict[str, Stream], tm: TopicMap, found_by: dict[str, str], path: Path) -> tuple[Pinhole, str] | None:
+    """The pinhole the log's depth images were taken through, and where it came from: the map's
+    ``depth_intrinsics``, else the log's camera_info (one calibration for the whole log), else,
+    for images already at the dataset's size, the dataset camera itself (recorded as assumed).
+    None without depth. Anything else is an error: reprojecting needs the intrinsics."""
+    if "depth" not in streams:
+        return None
+    s = streams["depth"]
+    h, w = s.v.shape[1:]
+    if tm.depth_intrinsics is not None:
+        cam, how = tm.depth_intrinsics, "depth_intrinsics in the map"
+    elif "camera_info" in streams:
+        ci = streams["camera_info"]
+        changed = ~np.isclose(ci.v, ci.v[0], rtol=1e-6, atol=1e-6).all(1)
+        if changed.any():
+            raise DatasetError(
+                f"{path}: {ci.topic} changes during the log (from {ci.v[0].tolist()} to {ci.v[changed][0].tolist()}, "
+                "width height fx fy cx cy); dwmp reprojects with one: split the log, or give depth_intrinsics in --map"
+            )
+        cw, ch, fx, fy, cx, cy = ci.v[0]
+        cam, how = Pinhole(int(cw), int(ch), fx, fy, cx, cy), f"{ci.topic} ({found_by.get('camera_info', 'map')})"
+    elif (h, w) == (DATASET_CAMERA.height, DATASET_CAMERA.width):
+        return DATASET_CAMERA, "assumed: the dataset camera's (no camera_info in the log)"
+    else:
+        raise DatasetError(
+            f"{path}: the depth images on {s.topic} are {w}x{h} and the log has no camera_info for them "
+            f"(looked beside {s.topic} and at {', '.join(tm.topics['camera_info'] or ['no name'])}); dwmp needs "
+            f"the intrinsics to reproject them into the dataset's {DATASET_CAMERA.width}x{DATASET_CAMERA.height} camera: "
+            "name the topic as topics.camera_info in --map, or give depth_intrinsics {width, height, fx, fy, cx, cy}"
+        )
+    if (cam.width, cam.height) != (w, h):
+        raise DatasetError(
+            f"{path}: the depth images on {s.topic} are {w}x{h} but their calibration ({how}) is for {cam.width}x{cam.height}"
+        )
+    return cam, how
 
 
 def _pieces(valid: list[tuple[int, int]], opts: ImportOptions) -> list[np.ndarray]:
@@ -407,15 +499,24 @@ def _frames(n: int, T: int) -> str:
     return "every frame" if n == T else f"{n} of {T} frames"
 
 
-def import_settings(tm: TopicMap, found_by: dict[str, str], subs: dict[str, str]) -> str:
+def import_settings(
+    tm: TopicMap, found_by: dict[str, str], subs: dict[str, str], camera: tuple[Pinhole, str] | None = None
+) -> str:
     """``EpisodeMeta.settings`` of an imported episode: the map used, how each topic was found,
-    and every substitution (slot -> what stands in for it)."""
-    record = {"map": tm.to_dict(), "found_by": found_by, "substitutions": subs}
+    every substitution (slot -> what stands in for it) and the depth camera reprojected from."""
+    record = {"map": tm.to_dict(), "map_source": tm.source, "found_by": found_by, "substitutions": subs}
+    if camera is not None:
+        record["depth_camera"] = {"intrinsics": vars(camera[0]), "from": camera[1]}
     return json.dumps({IMPORT_KEY: record}, sort_keys=True)
 
 
 def build_episode(
-    streams: dict[str, Stream], ticks: np.ndarray, tm: TopicMap, source: str, found_by: dict[str, str] | None = None
+    streams: dict[str, Stream],
+    ticks: np.ndarray,
+    tm: TopicMap,
+    source: str,
+    found_by: dict[str, str] | None = None,
+    camera: tuple[Pinhole, str] | None = None,
 ) -> EpisodeData:
     """One episode on ``ticks``. Every slot not measured by its own stream is filled from another
     source or a constant; each such substitution is recorded in ``meta.settings`` (never silent)."""
@@ -492,7 +593,12 @@ def build_episode(
 
     if "depth" in streams:
         s = streams["depth"]
+        assert s.v.shape[1:] == DEPTH_SHAPE, s.v.shape  # reprojected into the dataset camera
         depth = s.v[np.maximum(held(s.t, ticks), 0)]
+        if camera is not None and camera[1].startswith("assumed"):
+            subs["depth_intrinsics"] = (
+                f"the dataset camera's ({DATASET_CAMERA.width}x{DATASET_CAMERA.height}): no camera_info in the log"
+            )
     else:
         depth = np.zeros((T, *DEPTH_SHAPE), np.uint16)
         subs["depth"] = "0 = invalid pixels (depth switched off in the map)"
@@ -520,7 +626,7 @@ def build_episode(
         exploration=-1,
         contact_steps=-1,
         episode_return=0.0,
-        settings=import_settings(tm, found_by or {}, subs),
+        settings=import_settings(tm, found_by or {}, subs, camera),
         **REAL,
     )
     done = np.zeros(T, bool)

@@ -16,6 +16,8 @@ from typing import IO
 
 import numpy as np
 
+from dwmp_data.camera import Pinhole
+
 #: Fields of each message type (interface definitions of ROS 2 common_interfaces, comments dropped).
 FIELDS: dict[str, str] = {
     "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
@@ -64,8 +66,7 @@ def msgdef(name: str) -> str:
     return "\n".join(parts) + "\n"
 
 
-#: Schema name (``pkg/msg/Name``, as rosbag2 writes it) -> schema text; CameraInfo is not read,
-#: but a camera driver publishes it beside the depth images, as the importer must tolerate.
+#: Schema name (``pkg/msg/Name``, as rosbag2 writes it) -> schema text.
 MSGDEFS: dict[str, str] = {
     f"{n.split('/')[0]}/msg/{n.split('/')[1]}": msgdef(n)
     for n in (
@@ -204,16 +205,17 @@ class Ros2LogWriter:
             **kw,
         )
 
-    def camera_info(self, topic: str, t_ns: int, height: int, width: int, frame_id: str = "depth_camera", **kw) -> None:
-        """A pinhole calibration (90° field of view), what a camera driver sends beside its images."""
-        f = width / 2
-        k = [f, 0.0, width / 2, 0.0, f, height / 2, 0.0, 0.0, 1.0]
+    def camera_info(
+        self, topic: str, t_ns: int, camera: Pinhole, frame_id: str = "depth_camera", distortion=(0.0,) * 5, **kw
+    ) -> None:
+        """A pinhole calibration (rectified unless ``distortion``), what a camera driver sends beside each image."""
+        k = camera.k.reshape(-1).tolist()
         msg = {
             "header": _header(t_ns, frame_id),
-            "height": height,
-            "width": width,
+            "height": camera.height,
+            "width": camera.width,
             "distortion_model": "plumb_bob",
-            "d": [0.0] * 5,
+            "d": list(distortion),
             "k": k,
             "r": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
             "p": k[:3] + [0.0] + k[3:6] + [0.0] + k[6:] + [0.0],

@@ -9,6 +9,12 @@ How a role finds its topic (:func:`resolve_topics`, before a single message is r
    that no other role took. The optional target and command are found by name only: a command is a
    JointState like the joint states, so a type cannot tell them apart.
 
+The depth camera's calibration (camera_info) is looked for beside the chosen depth topic
+(``/a/depth/image_rect_raw`` -> ``/a/depth/camera_info``, or ``<depth>/camera_info``), then by the
+default and known names; without one, the map's ``depth_intrinsics`` give the camera. A file
+written by ``dwmp export-mcap`` stores its own map (:data:`FILE_MAP_RECORD`), used when no
+``--map`` is given.
+
 Two known names, or two channels of the type, make a role ambiguous: an error names the candidates
 and asks for ``--map``. Every missing or ambiguous role is listed in one error. How each topic was
 found is logged and kept in each episode's metadata (``episode.settings``, key ``import``).
@@ -28,10 +34,13 @@ are found as above. The YAML (every key optional; ``preset:`` starts from a pres
       depth: /camera/depth/image_rect_raw  # sensor_msgs/Image 16UC1 mm | 32FC1 m (or foxglove.RawImage)
       target: /target                  # geometry_msgs/PointStamped (or foxglove.Point3InFrame)
       command: /joint_command          # sensor_msgs/JointState whose positions are the PD targets
+      camera_info: /camera/depth/camera_info  # sensor_msgs/CameraInfo (or foxglove.CameraCalibration)
     joints:                    # dataset joint -> name in the log; only the ones that differ
       left_hip_pitch_joint: L_LEG_HIP_PITCH
     odometry_twist_frame: child   # child: twist in the base frame (nav_msgs convention); parent: in the odom frame
     target_frame: world           # world: target in the odometry frame; heading: already in the base heading frame
+    depth_intrinsics:             # the depth camera when the log has no camera_info (pixels, rectified)
+      {width: 106, height: 60, fx: 55.9, fy: 54.1, cx: 52.5, cy: 29.5}   # or {width, height, k: [9 numbers]}
 
 ``joints`` may also be a list of 29 log names in dataset order. Switching imu, odometry or depth off
 (null) is the user's consent to a substitute (orientation and angular velocity from odometry; zero
@@ -44,7 +53,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from dwmp_data.errors import DatasetError, MissingError
+from dwmp_data.camera import Pinhole
+from dwmp_data.errors import DatasetError, MissingError, UsageError
 from dwmp_data.spec import JOINT_NAMES
 
 #: role -> accepted schema names (ROS 2 names without "/msg/", Foxglove protobuf full names).
@@ -55,6 +65,7 @@ ROLE_TYPES: dict[str, tuple[str, ...]] = {
     "depth": ("sensor_msgs/Image", "foxglove.RawImage"),
     "target": ("geometry_msgs/PointStamped", "foxglove.Point3InFrame"),
     "command": ("sensor_msgs/JointState", "foxglove.JointStates"),
+    "camera_info": ("sensor_msgs/CameraInfo", "foxglove.CameraCalibration"),
 }
 ROLES = tuple(ROLE_TYPES)
 DEFAULT_TOPICS: dict[str, str | None] = {
@@ -64,6 +75,7 @@ DEFAULT_TOPICS: dict[str, str | None] = {
     "depth": "/camera/depth/image_rect_raw",
     "target": "/target",
     "command": "/joint_command",
+    "camera_info": "/camera/depth/camera_info",
 }
 #: Roles that feed the observation: missing one is an error unless the map switches it off (null).
 REQUIRED = ("joint_states", "imu", "odometry", "depth")
@@ -77,9 +89,16 @@ PRESETS: dict[str, dict[str, tuple[str, ...]]] = {
         "imu": ("/imu/data",),
         "odometry": ("/odom", "/odometry"),
         "depth": ("/camera/depth/image_rect_raw",),
+        "camera_info": ("/camera/depth/camera_info",),
     },
-    "realsense": {"depth": ("/camera/camera/depth/image_rect_raw", "/camera/depth/image_rect_raw")},
+    "realsense": {
+        "depth": ("/camera/camera/depth/image_rect_raw", "/camera/depth/image_rect_raw"),
+        "camera_info": ("/camera/camera/depth/camera_info", "/camera/depth/camera_info"),
+    },
 }
+#: The metadata record in which ``dwmp export-mcap`` stores the map that reads its file back; used
+#: when no ``--map`` is given.
+FILE_MAP_RECORD = "dwmp.import_map"
 #: role -> every known name besides the default, in preset order.
 KNOWN_TOPICS: dict[str, tuple[str, ...]] = {
     r: tuple(dict.fromkeys(n for p in PRESETS.values() for n in p.get(r, ()) if n != DEFAULT_TOPICS[r])) for r in ROLES
@@ -87,7 +106,7 @@ KNOWN_TOPICS: dict[str, tuple[str, ...]] = {
 CLOCKS = ("header", "log")
 TWIST_FRAMES = ("child", "parent")
 TARGET_FRAMES = ("world", "heading")
-_KEYS = ("preset", "clock", "topics", "joints", "odometry_twist_frame", "target_frame")
+_KEYS = ("preset", "clock", "topics", "joints", "odometry_twist_frame", "target_frame", "depth_intrinsics")
 
 Topics = dict[str, tuple[str, ...] | None]
 
@@ -110,6 +129,10 @@ class TopicMap:
     clock: str = "header"
     odometry_twist_frame: str = "child"
     target_frame: str = "world"
+    #: The depth camera's intrinsics when the log has no camera_info (None: read camera_info).
+    depth_intrinsics: Pinhole | None = None
+    #: Where the map came from: "defaults", a preset, a YAML path, or the file's own record.
+    source: str = "defaults"
 
     def __post_init__(self):
         _choice("clock", self.clock, CLOCKS)
@@ -126,6 +149,8 @@ class TopicMap:
             raise DatasetError(f"map: each topic may feed one role only, got {self.to_dict()['topics']}")
         if not (self.topics["imu"] or self.topics["odometry"]):
             raise DatasetError("map: name an imu or an odometry topic (the base orientation comes from one of them)")
+        if self.depth_intrinsics is not None and "camera_info" in self.explicit:
+            raise DatasetError("map: give the depth camera's intrinsics once: topics.camera_info or depth_intrinsics, not both")
 
     def topic(self, role: str) -> str | None:
         """The role's topic once resolved (:func:`resolve_topics`), None when it has none."""
@@ -143,6 +168,7 @@ class TopicMap:
             "joints": renamed,
             "odometry_twist_frame": self.odometry_twist_frame,
             "target_frame": self.target_frame,
+            **({"depth_intrinsics": vars(self.depth_intrinsics)} if self.depth_intrinsics else {}),
         }
 
 
@@ -162,10 +188,11 @@ def _names(value, role: str, source: str) -> tuple[str, ...] | None:
 
 
 def preset_map(name: str) -> TopicMap:
-    """A preset's topics, required; the roles it leaves out keep the defaults."""
+    """A preset's topics, required (camera_info: if present); the roles it leaves out keep the defaults."""
     if name not in PRESETS:
         raise DatasetError(f"unknown map preset {name!r}; presets: {', '.join(PRESETS)} (or give a YAML file)")
-    return replace(TopicMap(), topics={**_default_topics(), **PRESETS[name]}, explicit=frozenset(PRESETS[name]))
+    explicit = frozenset(PRESETS[name]) - {"camera_info"}
+    return replace(TopicMap(), topics={**_default_topics(), **PRESETS[name]}, explicit=explicit, source=f"preset {name}")
 
 
 def parse_map(data: dict | None, source: str = "map") -> TopicMap:
@@ -187,7 +214,27 @@ def parse_map(data: dict | None, source: str = "map") -> TopicMap:
     joints = _parse_joints(data.get("joints"), source)
     explicit = (tm.explicit - set(named)) | frozenset(r for r, t in named.items() if t)
     kw = {k: data[k] for k in ("clock", "odometry_twist_frame", "target_frame") if k in data}
-    return replace(tm, topics={**tm.topics, **named}, explicit=explicit, joints=joints, **kw)
+    if data.get("depth_intrinsics") is not None:
+        kw["depth_intrinsics"] = _parse_intrinsics(data["depth_intrinsics"], source)
+    return replace(tm, topics={**tm.topics, **named}, explicit=explicit, joints=joints, source=source, **kw)
+
+
+def _parse_intrinsics(spec, source: str) -> Pinhole:
+    """``{width, height, fx, fy, cx, cy}`` or ``{width, height, k: [9 numbers, row-major]}``."""
+    want = "depth_intrinsics must be {width, height, fx, fy, cx, cy} or {width, height, k: [9 numbers]} in pixels"
+    if not isinstance(spec, dict):
+        raise DatasetError(f"{source}: {want}, got {spec!r}")
+    keys = {"width", "height", "k"} if "k" in spec else {"width", "height", "fx", "fy", "cx", "cy"}
+    if set(spec) != keys:
+        raise DatasetError(f"{source}: {want}, got keys {sorted(spec)}")
+    try:
+        if "k" in spec:
+            if not (isinstance(spec["k"], list) and len(spec["k"]) == 9):
+                raise ValueError("k must hold 9 numbers")
+            return Pinhole.from_k(int(spec["width"]), int(spec["height"]), [float(x) for x in spec["k"]])
+        return Pinhole(int(spec["width"]), int(spec["height"]), *(float(spec[k]) for k in ("fx", "fy", "cx", "cy")))
+    except (TypeError, ValueError, UsageError) as e:
+        raise DatasetError(f"{source}: depth_intrinsics: {e}") from None
 
 
 def _parse_joints(spec, source: str) -> tuple[str, ...]:
@@ -214,18 +261,23 @@ def load_map(path: Path | str | None) -> TopicMap:
     """Read a ``--map`` YAML file or preset name; ``None`` gives the defaults."""
     if path is None:
         return TopicMap()
-    import yaml
-
     path = Path(path)
     if not path.exists():
         if str(path) in PRESETS:
             return preset_map(str(path))
         raise MissingError(f"map file {path} does not exist (nor is it a preset: {', '.join(PRESETS)})")
+    return read_map_text(path.read_text(), str(path))
+
+
+def read_map_text(text: str, source: str) -> TopicMap:
+    """A map from YAML text (a ``--map`` file, or a file's own :data:`FILE_MAP_RECORD`)."""
+    import yaml
+
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise DatasetError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from e
-    return parse_map(data, str(path))
+        raise DatasetError(f"{source}: not valid YAML ({' '.join(str(e).split())})") from e
+    return parse_map(data, source)
 
 
 def dump_map(tm: TopicMap) -> str:
@@ -253,8 +305,8 @@ def resolve_topics(tm: TopicMap, present: dict[str, str]) -> Resolution:
     found_by: dict[str, str] = {}
     missing, ambiguous, pending = [], [], []
     for role, names in tm.topics.items():
-        if not names:
-            continue
+        if not names or (role == "camera_info" and role not in tm.explicit):
+            continue  # camera_info is looked for beside the depth topic, once that is known
         if role in tm.explicit:
             hit = [n for n in names if n in kind]
             if hit:
@@ -287,6 +339,19 @@ def resolve_topics(tm: TopicMap, present: dict[str, str]) -> Resolution:
         else:
             names = (*tm.topics[role], *(n for n in KNOWN_TOPICS[role] if n not in tm.topics[role]))
             missing.append(f"{role} ({', '.join(names)} or any {' or '.join(ROLE_TYPES[role])})")
+    names = tm.topics["camera_info"]
+    if names and "camera_info" not in tm.explicit and tm.depth_intrinsics is None:
+        depth = chosen.get("depth")
+        beside = [f"{depth.rsplit('/', 1)[0]}/camera_info", f"{depth}/camera_info"] if depth else []
+        for how, cands in (
+            ("beside the depth topic", beside),
+            ("default name", names[:1]),
+            ("known name", KNOWN_TOPICS["camera_info"]),
+        ):
+            hit = [n for n in dict.fromkeys(cands) if fits("camera_info", n) and n not in taken]
+            if hit:
+                chosen["camera_info"], found_by["camera_info"] = hit[0], how
+                break
     problems = []
     if missing:
         off = [r for r in ("imu", "odometry", "depth") if any(m.startswith(f"{r} ") for m in missing)]
