@@ -668,6 +668,26 @@ def _viewer_executable() -> str | None:
     return str(exe) if exe.exists() else None
 
 
+def _viewer_binary() -> str | None:
+    """The viewer binary itself, not the ``rerun`` entry point (a Python wrapper that runs it as a
+    child): a server started as the binary can be tied to dwmp's lifetime (:func:`_die_with_parent`)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is None or spec.origin is None:
+        return None
+    exe = Path(spec.origin).with_name("rerun")
+    return str(exe) if exe.is_file() and os.access(exe, os.X_OK) else None
+
+
+def _die_with_parent() -> None:
+    """In the server's child process: the kernel sends it SIGTERM when dwmp dies, however it dies
+    (a SIGKILLed ``inspect --serve`` left an orphaned server spinning a core)."""
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def viewer_env() -> dict[str, str]:
     """The environment for a Rerun viewer dwmp starts: its analytics off, without touching the
     user's own Rerun settings (a dwmp-owned config directory, made once with Rerun's own
@@ -685,10 +705,18 @@ def _serve(rrd: Path, sink: Sink, scratch: Path, stream: rr.RecordingStream) -> 
     exe = _viewer_executable()
     if exe is None:
         raise UsageError("the Rerun viewer executable is missing beside this Python; reinstall rerun-sdk")
+    exe = _viewer_binary() or exe
     cmd = [exe, "--serve-web", "--bind", sink.bind, "--web-viewer-port", str(sink.web_port), "--port", str(sink.grpc_port)]
     log = scratch / "server.log"
     with log.open("wb") as fh:
-        proc = subprocess.Popen([*cmd, str(rrd)], env=viewer_env(), stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(
+            [*cmd, str(rrd)],
+            env=viewer_env(),
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+        )
     host = "localhost" if not sink.public else socket.gethostname()
     rec = Recording(stream, "", proc, scratch)
     deadline = time.monotonic() + 30

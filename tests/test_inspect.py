@@ -504,10 +504,15 @@ def test_sink_bind_is_checked_and_public_addresses_are_told_apart():
 
 
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the Linux kernel's socket table")
-def test_serve_prints_the_web_viewer_address(tiny_dataset):
+@pytest.mark.parametrize("stop", ["interrupt", "kill"])
+def test_serve_prints_the_web_viewer_address(tiny_dataset, stop):
+    """Served on this machine only, analytics off; stopped by Ctrl-C, or killed outright, the server
+    goes with it (a SIGKILLed dwmp once left an orphaned server spinning a core)."""
     web, grpc = _free_port(), _free_port()
     cmd = [
         sys.executable,
+        "-X",
+        "faulthandler",
         "-m",
         "cli.main",
         "inspect",
@@ -545,9 +550,19 @@ def test_serve_prints_the_web_viewer_address(tiny_dataset):
         config = Path(viewer_env()["XDG_CONFIG_HOME"]) / "rerun" / "analytics.json"
         assert json.loads(config.read_text())["analytics_enabled"] is False  # the viewers dwmp starts: analytics off
         assert proc.poll() is None  # still serving
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
-        time.sleep(0.5)
+        if stop == "interrupt":
+            proc.send_signal(signal.SIGINT)
+            try:
+                assert proc.wait(timeout=60) == 0
+            except subprocess.TimeoutExpired:  # say where it hangs: faulthandler dumps every thread on SIGABRT
+                proc.send_signal(signal.SIGABRT)
+                pytest.fail(f"no exit 60 s after Ctrl-C; its threads:\n{proc.communicate(timeout=30)[0][-6000:]}")
+        else:
+            proc.kill()
+            proc.wait()
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and (_listening_on(web) or _listening_on(grpc)):
+            time.sleep(0.2)
         assert not _listening_on(web) and not _listening_on(grpc)  # the server went with it
     finally:
         if proc.poll() is None:
