@@ -25,7 +25,9 @@ def import_mcap_command(
         "--map",
         help="A preset (unitree-ros2: Unitree's ROS 2 bridge; realsense: the RealSense driver's depth) or a YAML "
         "mapping of topics and joint names. Without it each role takes its default name (see --print-map), else the "
-        "one known name of a preset in the log, else the one channel of its message type; an ambiguous role asks for --map.",
+        "one known name of a preset in the log, else the one channel of its message type; an ambiguous role asks for --map. "
+        "The depth camera's intrinsics come from the camera_info beside the depth topic, or depth_intrinsics in the map. "
+        "A file written by export-mcap carries its own map.",
     ),
     repo_id: str = typer.Option("local/real_g1", help="Dataset id 'owner/name'."),
     root: Path = typer.Option(Path("datasets"), help="Dataset root; the dataset goes to ROOT/REPO_ID."),
@@ -48,7 +50,7 @@ def import_mcap_command(
     """Import ROS 2 MCAP logs of a real G1 into a LeRobot v3 dataset (phase 'real', 50 Hz wire format).
 
     Joint states, IMU and odometry are interpolated onto the 50 Hz clock, depth images held at the
-    camera's rate. Every log is converted before anything is written: a bad log changes nothing.
+    camera's rate and reprojected through their own camera (camera_info) into the dataset's. Every log is converted before anything is written: a bad log changes nothing.
     Which topic fed each role, and every slot filled from another source (a substitution), is
     printed and recorded in each episode's metadata (`dwmp dataset info` shows them).
     """

@@ -90,12 +90,11 @@ class Pinhole:
 #: surface (a cylinder bar), across a crease (a wall's foot, where depth peaks between samples) or
 #: a depth edge it is not, and its error is bounded by the second differences of inverse depth
 #: along the rows and columns through those pixels (:func:`_kink_error`). A ray whose bound
-#: exceeds ERR_MM is invalid (0), as a
-#: sensor's own holes; so is one whose corners spread more than SPAN of their inverse depth (a
-#: surface seen edge-on). Sensor noise also makes second differences: the part of each within
-#: NOISE_K sigmas of the image's own noise does not count. A stereo sensor's noise grows with
-#: depth (relative noise s * z); s is estimated per image from the median second difference
-#: (planes give 0, noise a half-normal).
+#: exceeds ERR_MM is invalid (0), as a sensor's own holes; so is one whose corners spread more than
+#: SPAN of their inverse depth (a surface seen edge-on). Sensor noise also makes second
+#: differences: the part of each within NOISE_K sigmas of the image's own noise does not count. A
+#: stereo sensor's noise grows with depth (relative noise s * z); s is estimated per image from the
+#: median second difference (planes give 0, noise a half-normal).
 ERR_MM, SPAN, NOISE_K = 4.0, 0.05, 4.0
 BLIND = 1e9  # a second difference that cannot be read: larger than any bound allows
 _SQRT6 = math.sqrt(6.0)  # a second difference of three independent samples has sqrt(6) sigmas
@@ -176,8 +175,8 @@ def reproject_depth(depth_mm: np.ndarray, src: Pinhole, dst: Pinhole, far_mm: in
     through ``dst`` (same optical centre and axes): inverse depth interpolated bilinearly where that
     is within ERR_MM; 0 where the target ray leaves the source image, lands next to an invalid (0)
     source pixel, or falls across an edge or a crease. Far-clipped pixels (``far_mm``: nothing in
-    range) give the far clip between them and nothing next to a surface (where the surface leaves
-    the range is unknown)."""
+    range) give the far clip between them; next to a surface (where it leaves the range is unknown)
+    nothing, unless the sensor's noise exceeds the corners' spread anyway."""
     assert depth_mm.dtype == np.uint16 and depth_mm.shape[-2:] == (src.height, src.width), (depth_mm.shape, src)
     if src == dst:
         return depth_mm.copy()
@@ -231,7 +230,8 @@ def _reproject(depth_mm: np.ndarray, src: Pinhole, dst: Pinhole, far_mm: int) ->
         depth = 1.0 / np.where(valid, inv_out, 1.0)
     rn = rel_noise.reshape(n, -1)
     allow = np.float32(NOISE_K) * np.maximum(np.maximum(rn[:, idx[0]], rn[:, idx[1]]), np.maximum(rn[:, idx[2]], rn[:, idx[3]]))
-    edge_on = hi - lo > (SPAN + allow) * (inv[0] + inv[1] + inv[2] + inv[3]) / 4  # what the noise puts between them
+    # allow: the spread the sensor's own noise puts between the corners
+    edge_on = hi - lo > (SPAN + allow) * (inv[0] + inv[1] + inv[2] + inv[3]) / 4
     # between a surface and the far clip the surface's exit from the range is unknown: the corners'
     # spread bounds the error, accepted where the noise is larger anyway
     mixed_ok = ~on_surface & (hi_mm - lo_mm <= ERR_MM + allow * depth)

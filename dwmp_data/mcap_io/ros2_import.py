@@ -445,7 +445,7 @@ def depth_camera(streams: dict[str, Stream], tm: TopicMap, found_by: dict[str, s
     else:
         raise DatasetError(
             f"{path}: the depth images on {s.topic} are {w}x{h} and the log has no camera_info for them "
-            f"(looked beside {s.topic} and at {', '.join(tm.topics['camera_info'] or ['no name'])}); dwmp needs "
+            f"(looked for {s.topic.rsplit('/', 1)[0]}/camera_info, {s.topic}/camera_info and the known names); dwmp needs "
             f"the intrinsics to reproject them into the dataset's {DATASET_CAMERA.width}x{DATASET_CAMERA.height} camera: "
             "name the topic as topics.camera_info in --map, or give depth_intrinsics {width, height, fx, fy, cx, cy}"
         )
