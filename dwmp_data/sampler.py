@@ -69,7 +69,9 @@ def build_cache(path: Path, out: Path, log=None) -> None:
     feats = info["features"]
     n = int(info["total_frames"])
     keys = [k for k in NUMERIC_KEYS if k in feats] + ([DEPTH_KEY] if DEPTH_KEY in feats else [])
-    tmp = out.with_name(out.name + ".building")
+    # one build directory per process: two runs opening a new dataset at once (a pretrain beside a
+    # finetune) each build, and the first to finish is kept (same fingerprint, same content)
+    tmp = out.with_name(f"{out.name}.building-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
@@ -77,8 +79,14 @@ def build_cache(path: Path, out: Path, log=None) -> None:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # a failed build (bad data, full disk, Ctrl-C) leaves nothing
         raise
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.replace(out)
+    if out.exists() and not (out / "episodes.json").exists():
+        shutil.rmtree(out, ignore_errors=True)  # an unfinished cache of an older layout
+    try:
+        tmp.rename(out)
+    except OSError:
+        if not (out / "episodes.json").exists():
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)  # another process finished the same cache first: use it
 
 
 def _build_into(path: Path, info: dict, keys: list[str], n: int, tmp: Path, log) -> None:

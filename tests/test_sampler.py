@@ -72,6 +72,30 @@ def test_cache_is_keyed_by_the_data(tiny_dataset, tmp_path):
     assert fingerprint(copy) != before
 
 
+def _open_store(args) -> int:
+    path, cache = args
+    return len(FrameStore.open(path, cache_dir=cache).episodes)
+
+
+def test_two_processes_building_one_cache_both_succeed(tiny_dataset, tmp_path):
+    """A pretrain and a finetune started together on a new dataset both build its frame cache (one
+    crashed on the other's half-built directory); each builds its own, the first finished is kept."""
+    import multiprocessing as mp
+
+    from dwmp_data.sampler import build_cache
+
+    cache = tmp_path / "cache"
+    with mp.get_context("spawn").Pool(2) as pool:
+        counts = pool.map(_open_store, [(tiny_dataset, cache)] * 2)
+    first = FrameStore.open(tiny_dataset, cache_dir=cache)
+    assert counts == [len(first.episodes)] * 2
+    # a build finishing after another: the finished cache stays (its memory maps stay readable)
+    before = first.arrays["action"].copy()
+    build_cache(tiny_dataset, cache / fingerprint(tiny_dataset))
+    np.testing.assert_array_equal(first.arrays["action"], before)
+    assert [p.name for p in cache.iterdir()] == [fingerprint(tiny_dataset)]  # no .building-* left
+
+
 def test_seq_len_is_bounded_by_the_longest_episode(store):
     """Issue 14: a window longer than every episode is padding only (and B x T frames of memory)."""
     from dwmp_data.errors import UsageError
