@@ -640,6 +640,35 @@ def _student_eval(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("student_table")
+def _student_table(r: dict, args: dict) -> list[str]:
+    fams = r["families"]
+    rows = []
+    for split in ("seen", "unseen"):
+        t = r["teacher"][split]
+        rows.append(["teacher", split, *[f"**{t[f]['clean_success']:.2f}** / {t[f]['success']:.2f}" for f in fams]])
+    for name, row in r["rows"].items():
+        label = f"{name} ({row['n']} seed{'s' if row['n'] > 1 else ''})"
+        for split in ("seen", "unseen"):
+            m, rg = row["mean"][split], row["range"][split]
+            cells = [
+                f"**{m[f]['clean_success']:.2f}** / {m[f]['success']:.2f}"
+                + (f" ({rg[f][0]:.2f}–{rg[f][1]:.2f})" if row["n"] > 1 else "")
+                for f in fams
+            ]
+            rows.append([label, split, *cells])
+    for name, vals in r["paper"].items():
+        rows.append([f"paper: {name}", "—", *[f"{v:.2f}" for v in vals]])
+    who = "; ".join(f"{name}: " + ", ".join(x["policy"] for x in row["runs"]) for name, row in r["rows"].items())
+    src = "; ".join(f"`{x['file']}` ({x['date'][:10]}, commit {(x['commit'] or '?')[:7]})" for x in r["sources"])
+    return table(["policy", "split", *fams], rows) + [
+        "",
+        f"Cells: **clean success** (no obstacle contact: the paper's metric) / success with contacts allowed, the mean "
+        f"over seeds (range of clean success in brackets); {r['episodes']} episodes per family and split, the same scenes "
+        f"for every policy (the teacher's row is identical in every evaluation merged). Runs: {who}. Merged from {src}.",
+    ]
+
+
 @renders("student_lateral")
 def _student_lateral(r: dict, args: dict) -> list[str]:
     def cell(s: dict) -> str:
@@ -707,6 +736,7 @@ LIBS = {
     "student_rollout_speed": ("mujoco", "torch", "onnxruntime"),
     "student_eval": ("mujoco", "torch", "onnxruntime"),
     "student_lateral": ("mujoco", "torch", "onnxruntime"),
+    "student_table": (),
     "student_onnx_speed": ("torch", "onnxruntime"),
 }
 

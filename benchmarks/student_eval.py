@@ -47,6 +47,24 @@ def scenes(episodes: int, seed: int, difficulty: float) -> list[PlanItem]:
     return items
 
 
+def run_record(run: str, ck: dict, representation: str) -> dict:
+    """How a student was trained: its seed, and everything that must match for two runs to count
+    as seeds of one row (the budget, the teacher data, the world model's settings)."""
+    st = ck["settings"]
+    ft = dict(st["finetune"])
+    seed = ft.pop("seed")
+    for k in ("threads", "device"):  # how fast, not what is learned
+        ft.pop(k, None)
+    return {
+        "run": run,
+        "representation": representation,
+        "seed": seed,
+        "best_iteration": ck["iteration"],
+        "teacher_dataset": ck["teacher_dataset"]["identity"],
+        "setup": {"finetune": ft, "student": st["student"], "env": st["env"], "world_model": ck.get("world_model_config")},
+    }
+
+
 def table_of(results: list[EpisodeResult]) -> dict:
     return {split: summarise([r for r in results if r.split == split]) for split in SPLITS}
 
@@ -79,6 +97,7 @@ def main() -> None:
     ]
     rows["teacher"], walls["teacher"] = table_of(res), time.perf_counter() - t0
     meta = {"teacher": "privileged teacher (fastsac), exploration 0"}
+    runs = {}  # what student_table.py checks before it averages runs as seeds of one row
 
     for spec in args.student:
         name, _, run = spec.partition("=")
@@ -89,6 +108,7 @@ def main() -> None:
         res = [EpisodeResult.of(e.meta) for e in eps]
         rows[name], walls[name] = table_of(res), time.perf_counter() - t0
         meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
+        runs[name] = run_record(run, ck, student.cfg.representation)
     for name, t in rows.items():
         for split in SPLITS:
             line = " ".join(f"{f} {t[split][f]['clean_success']:.2f}/{t[split][f]['success']:.2f}" for f in FAMILIES)
@@ -97,7 +117,15 @@ def main() -> None:
         args.results,
         "student_eval",
         args,
-        {"families": list(FAMILIES), "rows": rows, "policies": meta, "wall_s": walls, "paper": PAPER, "episodes": args.episodes},
+        {
+            "families": list(FAMILIES),
+            "rows": rows,
+            "policies": meta,
+            "runs": runs,
+            "wall_s": walls,
+            "paper": PAPER,
+            "episodes": args.episodes,
+        },
         clock,
     )
 

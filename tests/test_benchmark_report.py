@@ -300,3 +300,55 @@ def test_koopman_compare_renders_mean_and_sample_std_per_split():
     text = "\n".join(lines)
     assert "| dmd | — | — | 0.200 | 0.500 |" in text
     assert "| Koopman default | 3 | 0.9920 | 0.200 ± 0.100 | 0.400 ± 0.200 |" in text  # sample std (ddof 1)
+
+
+def test_student_table_merges_only_what_shares_one_table(tmp_path, monkeypatch):
+    """Evaluations from different sessions go into one Table III only when they ran on the same
+    scenes (identical teacher rows), and runs of one name are averaged only as distinct seeds of
+    the same setup."""
+    import copy
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    st = _load("student_table")
+    base = json.loads((BENCH / "results" / "student_eval.json").read_text())
+    name = next(n for n in base["results"]["rows"] if n != "teacher")
+
+    def evaluation(seed: int, clean: float, **setup) -> dict:
+        rec = copy.deepcopy(base)
+        res = rec["results"]
+        res["rows"] = {"teacher": res["rows"]["teacher"], name: copy.deepcopy(res["rows"][name])}
+        for split in res["rows"][name].values():
+            for cell in split.values():
+                cell["clean_success"] = clean
+        res["policies"] = {"teacher": res["policies"]["teacher"], name: f"runs/s{seed}"}
+        info = {"run": f"runs/s{seed}", "representation": "dwmp", "seed": seed, "best_iteration": 35}
+        res["runs"] = {name: {**info, "teacher_dataset": "abc", "setup": {"finetune": {"iterations": 50, **setup}}}}
+        return rec
+
+    def merge(*recs):
+        return st.merge([(tmp_path / f"e{i}.json", r) for i, r in enumerate(recs)])
+
+    out = merge(evaluation(0, 0.4), evaluation(1, 0.6))
+    row = out["rows"][name]
+    assert row["n"] == 2 and row["seeds"] == [0, 1]
+    assert row["mean"]["seen"]["ceil"]["clean_success"] == pytest.approx(0.5)
+    assert row["range"]["unseen"]["bar"] == [0.4, 0.6]
+    lines = report.RENDERERS["student_table"](out, {})
+    assert any(f"{name} (2 seeds)" in line and "(0.40–0.60)" in line for line in lines)
+
+    with pytest.raises(st.TableError, match="seed 1"):
+        merge(evaluation(1, 0.4), evaluation(1, 0.6))
+    with pytest.raises(st.TableError, match="differ in setup"):
+        merge(evaluation(0, 0.4), evaluation(1, 0.6, iterations=20))
+    moved = evaluation(1, 0.6)
+    moved["results"]["rows"]["teacher"]["seen"]["ceil"]["clean_success"] -= 0.05
+    with pytest.raises(st.TableError, match="teacher row differs"):
+        merge(evaluation(0, 0.4), moved)
+    other = evaluation(1, 0.6)
+    other["args"]["difficulty"] = 0.5
+    with pytest.raises(st.TableError, match="other scenes"):
+        merge(evaluation(0, 0.4), other)
+    unrecorded = evaluation(1, 0.6)
+    del unrecorded["results"]["runs"]
+    with pytest.raises(st.TableError, match="not all with their training setup"):
+        merge(evaluation(0, 0.4), unrecorded)
