@@ -560,7 +560,17 @@ def _student_rollout_speed(r: dict, args: dict) -> list[str]:
         ["loop", "env-steps/s", "/ sim only"],
         [
             ["sim only (the student's joint targets replayed, no network)", num(rt["sim_only"]), "1.00"],
-            ["student in the loop (encoders + policy, one batched call per step)", num(rt["student"]), f"{r['ratio']:.2f}"],
+            *(
+                [["student in the loop, torch eager", num(rt["student_torch"]), f"{rt['student_torch'] / rt['sim_only']:.2f}"]]
+                if "student_torch" in rt
+                else []
+            ),
+            [
+                "student in the loop (encoders + policy, one batched call per step"
+                + (", onnxruntime)" if "student_torch" in rt else ")"),
+                num(rt["student"]),
+                f"{r['ratio']:.2f}",
+            ],
             [
                 "student + teacher labels (DAgger, as finetune-student rolls out)",
                 num(rt["student_labelled"]),
@@ -571,7 +581,12 @@ def _student_rollout_speed(r: dict, args: dict) -> list[str]:
     return out + [
         "",
         f"{r['episodes']} episodes, {num(r['env_steps'])} env-steps, {r['envs']} lockstep envs on {r['threads']} threads; "
-        f"student: {r['representation']}, {r['student']}.",
+        f"student: {r['representation']}, {r['student']}."
+        + (
+            f" Exporting its step for onnxruntime: {r['onnx_export_s']:.1f} s (once per iteration)."
+            if "onnx_export_s" in r
+            else ""
+        ),
         f"Target ≥ {r['target_ratio']:g}× the sim-only loop: **{verdict(r['ratio'], r['target_ratio'])} ({r['ratio']:.2f})**.",
     ]
 

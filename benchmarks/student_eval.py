@@ -77,6 +77,7 @@ def add_scene_args(ap, episodes: int, what: str) -> None:
     ap.add_argument("--difficulty", type=float, default=0.0)
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--max-episode-s", type=float, default=30.0)
+    ap.add_argument("--engine", choices=("onnx", "torch"), default="onnx", help="what runs the students (as finetune-student)")
 
 
 def main() -> None:
@@ -104,11 +105,11 @@ def main() -> None:
         t0 = time.perf_counter()
         student, norm, ck = load_student(Path(run))
         with torch_threads(1):
-            eps = run_episodes(StudentBatchPolicy(student, norm, args.envs), items, env_cfg, args.envs, 2)
+            eps = run_episodes(StudentBatchPolicy(student, norm, args.envs, engine=args.engine), items, env_cfg, args.envs, 2)
         res = [EpisodeResult.of(e.meta) for e in eps]
         rows[name], walls[name] = table_of(res), time.perf_counter() - t0
         meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
-        runs[name] = run_record(run, ck, student.cfg.representation)
+        runs[name] = {**run_record(run, ck, student.cfg.representation), "engine": args.engine}
     for name, t in rows.items():
         for split in SPLITS:
             line = " ".join(f"{f} {t[split][f]['clean_success']:.2f}/{t[split][f]['success']:.2f}" for f in FAMILIES)

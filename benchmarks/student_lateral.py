@@ -100,7 +100,7 @@ def main() -> None:
         name, _, run = spec.partition("=")
         student, norm, ck = load_student(Path(run))
         desc = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
-        policies[name] = (StudentBatchPolicy(student, norm, args.envs), desc)
+        policies[name] = (StudentBatchPolicy(student, norm, args.envs, engine=args.engine), desc)
 
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}

@@ -4,8 +4,9 @@ at the same env count, in one run (issue 10's target: >= 0.7x).
 The student (a trained run's best checkpoint, or an untrained one on a world model) crosses a fixed
 set of scenes in ``--envs`` lockstep environments (``dwmp_data.vec_rollout``); the joint targets it
 produced are then replayed through the same lockstep machinery with no network (same states, same
-contacts, same depth renders): the sim-only loop. A third pass adds the teacher's DAgger labels, as
-``dwmp finetune-student`` rolls out.
+contacts, same depth renders): the sim-only loop. The student runs as ``dwmp finetune-student``
+runs it (``--engine onnx``: its exported step in onnxruntime), and once more in torch eager; a last
+pass adds the teacher's DAgger labels, as finetune-student rolls out.
 
     python benchmarks/student_rollout_speed.py --student runs/student_dwmp2 [--envs 16] [--episodes 16]
     python benchmarks/student_rollout_speed.py --world-model runs/wm_dwmp      # an untrained student
@@ -84,18 +85,31 @@ def main() -> None:
             eps = run_episodes(policy, items, env_cfg, args.envs, args.threads, labeler=labels)
         return eps, time.perf_counter() - t0
 
-    eps, t_student = timed(StudentBatchPolicy(student, norm, args.envs))
+    def policy(engine: str) -> StudentBatchPolicy:
+        return StudentBatchPolicy(student, norm, args.envs, engine=engine)
+
+    t0 = time.perf_counter()
+    policy("onnx")
+    export_s = time.perf_counter() - t0  # once per iteration in finetune-student, not per step
+    eps, t_student = timed(policy("onnx"))
     steps = sum(len(e) for e in eps)
     replay = Replay({e.meta.plan_index: e.action for e in eps}, {it.seed: it.index for it in items}, args.envs)
     eps_r, t_sim = timed(replay)
     assert [len(e) for e in eps_r] == [len(e) for e in eps], "the replay must retrace the student's episodes"
-    _, t_label = timed(StudentBatchPolicy(student, norm, args.envs), labels=labeler)
-    rates = {"sim_only": steps / t_sim, "student": steps / t_student, "student_labelled": steps / t_label}
+    eps_t, t_torch = timed(policy("torch"))
+    _, t_label = timed(policy("onnx"), labels=labeler)
+    rates = {
+        "sim_only": steps / t_sim,
+        "student": steps / t_student,
+        "student_torch": sum(len(e) for e in eps_t) / t_torch,
+        "student_labelled": steps / t_label,
+    }
     for k, v in rates.items():
         print(f"{k:17s}: {v:8,.0f} env-steps/s")
     ratio = rates["student"] / rates["sim_only"]
     print(
-        f"student / sim-only: {ratio:.2f} (target >= {TARGET_RATIO}); with DAgger labels {rates['student_labelled'] / rates['sim_only']:.2f}"
+        f"student / sim-only: {ratio:.2f} (target >= {TARGET_RATIO}); torch engine {rates['student_torch'] / rates['sim_only']:.2f}; "
+        f"with DAgger labels {rates['student_labelled'] / rates['sim_only']:.2f}; ONNX export {export_s:.1f} s"
     )
     _record.write(
         args.results,
@@ -112,6 +126,7 @@ def main() -> None:
             "ratio": ratio,
             "ratio_labelled": rates["student_labelled"] / rates["sim_only"],
             "target_ratio": TARGET_RATIO,
+            "onnx_export_s": export_s,
         },
         clock,
     )

@@ -243,6 +243,9 @@ class EvalConfig:
 
 # ---------------------------------------------------------------- Phase 2: the student
 REPRESENTATIONS = ("dwmp", "dwmp-nokoopman", "dreamer", "vae", "raw")
+#: What runs the student's step in lockstep rollouts (training and evaluation): its exported ONNX
+#: graph in onnxruntime (the deployed artifact; ~2.3x faster at 16 envs) or torch itself.
+ENGINES = ("onnx", "torch")
 #: The world-model kind each representation reads its features from (raw: none, trained end to end).
 REPRESENTATION_MODEL = {"dwmp": "dwmp", "dwmp-nokoopman": "dwmp", "dreamer": "dreamer", "vae": "vae", "raw": None}
 
@@ -340,9 +343,15 @@ class FinetuneConfig:
     eval_episodes: int = setting(4, "Evaluation episodes per family and split.", min=1)
     seed: int = setting(0, "Seed for weights, batches and the scene plan (same seed, same run).", min=0)
     device: str = setting("cpu", "cpu | cuda (the networks; the simulation runs on the CPU).")
+    engine: str = setting(
+        "onnx",
+        "What runs the student during rollouts and evaluations: onnx (its step exported afresh each "
+        "iteration, onnxruntime on one CPU thread, whatever --device trains) | torch. The same actions within 1e-6.",
+    )
 
     def __post_init__(self):
         check_settings(self)
+        check_choice(self.engine, ENGINES, "engine")
         check_choice(self.device, DEVICES, "device")
         if self.lambda_rl > 0 and self.explore_std == 0:
             raise UsageError("--lambda-rl weighs executed actions against the policy's mean: give the rollouts --explore-std > 0")

@@ -43,17 +43,21 @@ class _StudentStep(nn.Module):
     """One control step of the student: (prop, depth, prev_action, *state) -> (joint targets, *new state);
     the policy's mean, de-normalised inside the graph (clipped as :func:`student.to_joint_targets` does)."""
 
-    def __init__(self, student, norm: Normalizer):
+    def __init__(self, student, norm: Normalizer | None):
         super().__init__()
         self.student = student
         self.state_keys = list(student.representation.initial_state(1))
-        self.register_buffer("a_mean", torch.as_tensor(norm.action_mean, dtype=torch.float32))
-        self.register_buffer("a_std", torch.as_tensor(norm.action_std, dtype=torch.float32))
+        self.denormalise = norm is not None  # None: the normalised mean (rollouts add noise, then clip)
+        if norm is not None:
+            self.register_buffer("a_mean", torch.as_tensor(norm.action_mean, dtype=torch.float32))
+            self.register_buffer("a_std", torch.as_tensor(norm.action_std, dtype=torch.float32))
 
     def forward(self, prop, depth, prev_action, *state):
         x, new = self.student.representation.step(dict(zip(self.state_keys, state)), prop, depth, prev_action)
         mean, _ = self.student.policy(x)
-        return (mean.clamp(-NORM_CLIP, NORM_CLIP) * self.a_std + self.a_mean, *[new[k] for k in self.state_keys])
+        if self.denormalise:
+            mean = mean.clamp(-NORM_CLIP, NORM_CLIP) * self.a_std + self.a_mean
+        return (mean, *[new[k] for k in self.state_keys])
 
 
 def example_inputs(model: WorldModel) -> dict[str, torch.Tensor]:
@@ -67,13 +71,16 @@ def _inputs(depth_shape, state: dict) -> dict[str, torch.Tensor]:
     return ins
 
 
-def _export(step: nn.Module, ins: dict, out_name: str, path: Path | str, metadata: dict | None = None) -> list[str]:
+def _export(
+    step: nn.Module, ins: dict, out_name: str, path: Path | str, metadata: dict | None = None, dynamic_batch: bool = False
+) -> list[str]:
     names = ["prop", "depth", "prev_action", *step.state_keys]
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():
         # the modules' shape asserts read tensor shapes, constant for a traced graph by design
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        _trace(step, ins, names, out_name, path)
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter's notice: chosen (below)
+        _trace(step, ins, names, out_name, path, dynamic_batch)
     import onnx
 
     graph = onnx.load(str(path))
@@ -84,15 +91,19 @@ def _export(step: nn.Module, ins: dict, out_name: str, path: Path | str, metadat
     return [i.name for i in graph.graph.input]
 
 
-def _trace(step: nn.Module, ins: dict, names: list[str], out_name: str, path: Path | str) -> None:
+def _trace(step: nn.Module, ins: dict, names: list[str], out_name: str, path: Path | str, dynamic_batch: bool = False) -> None:
+    outs = [out_name, *[f"{k}_next" for k in step.state_keys]]
+    if dynamic_batch:  # traced at batch 2 so that no size-1 dimension is mistaken for the batch's
+        ins = {k: v.repeat(2, *([1] * (v.dim() - 1))) for k, v in ins.items()}
     torch.onnx.export(
         step,
         tuple(ins[n] for n in names),
         str(path),
         input_names=names,
-        output_names=[out_name, *[f"{k}_next" for k in step.state_keys]],
+        output_names=outs,
         opset_version=17,
         dynamo=False,
+        dynamic_axes={n: {0: "batch"} for n in names + outs} if dynamic_batch else None,
     )
 
 
@@ -114,6 +125,24 @@ def export_student_onnx(student, norm: Normalizer, path: Path | str) -> list[str
     meta = {k: json.dumps(v) for k, v in norm.to_dict().items()}
     meta.update(representation=student.cfg.representation, wire=wire_signature(tuple(student.depth_shape)))
     return _export(step, ins, "joint_targets", path, meta)
+
+
+def student_rollout_session(student, threads: int = 1):
+    """The student's step as an onnxruntime session over any batch of env slots, giving the
+    *normalised* mean (rollouts add their exploration noise, then clip and de-normalise, as the torch
+    path does). What lockstep rollouts run: ~2.3x faster than torch eager at 16 slots (per-op
+    overhead), equal to it within 1e-6. Exported afresh from the current weights (~2 s)."""
+    import copy
+    import tempfile
+
+    if next(student.parameters()).device.type != "cpu":
+        student = copy.deepcopy(student).cpu()
+    step = _StudentStep(student.eval(), None)
+    ins = _inputs(student.depth_shape, student.representation.initial_state(1))
+    with tempfile.TemporaryDirectory(prefix="dwmp-student-") as d:
+        path = Path(d) / "student_rollout.onnx"
+        _export(step, ins, "mean", path, dynamic_batch=True)
+        return onnx_session(path, threads)  # the graph is read into the session: the file may go
 
 
 def onnx_session(path: Path | str, threads: int = 1):

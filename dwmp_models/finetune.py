@@ -80,7 +80,7 @@ from dwmp_models.student import BEST, LAST, STUDENT_FORMAT, Student, StudentBatc
 EVAL_SEED = 1_000_000
 #: Settings a resumed run may change; anything else must match the checkpoint. (The warm start is
 #: done before the first checkpoint, so its length cannot change what a resumed run does.)
-RESUMABLE = frozenset({"iterations", "eval_every", "threads", "device", "bc_warmup_steps"})
+RESUMABLE = frozenset({"iterations", "eval_every", "threads", "device", "bc_warmup_steps", "engine"})
 VAL_WINDOWS = 32
 METRICS = "metrics.jsonl"
 
@@ -142,7 +142,7 @@ def rollout(
     """The student in ``min(envs, len(items))`` lockstep environments, labelled by the teacher (DAgger);
     ``beta``: the share of steps where the label is executed instead; ``explore_std``: noise on the mean."""
     envs = min(cfg.envs, len(items))
-    policy = StudentBatchPolicy(student, norm, envs, cfg.device, explore_std=explore_std)
+    policy = StudentBatchPolicy(student, norm, envs, cfg.device, explore_std=explore_std, engine=cfg.engine)
     labeler = functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking_policy)) if labels else None
     with torch_threads(1):
         return run_episodes(policy, items, env_cfg, envs, cfg.threads, labeler=labeler, phase="student", beta=beta)

@@ -38,7 +38,7 @@ from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, DEPTH_SHAPE, STATE, wire_signature
 from dwmp_models.batch import ACTION_DIM, NORM_CLIP, PROP_DIM, Batch, Normalizer, depth_unit
 from dwmp_models.checkpoint import CheckpointError, read_checkpoint
-from dwmp_models.config import StudentConfig, WorldModelConfig
+from dwmp_models.config import ENGINES, StudentConfig, WorldModelConfig, check_choice
 from dwmp_models.factory import build_world_model
 from dwmp_models.layers import ConvEncoder, gaussian_params, masked_mean, mlp
 from dwmp_models.world_model import State, WorldModel
@@ -188,7 +188,7 @@ def network_inputs(obs: list[Observation], first: np.ndarray, norm: Normalizer, 
 
 def to_joint_targets(mean: torch.Tensor, norm: Normalizer) -> np.ndarray:
     """Normalised policy means (n, A) -> absolute joint targets (n, 29) for the PD controllers."""
-    a = mean.detach().cpu().numpy().clip(-NORM_CLIP, NORM_CLIP)
+    a = (mean.detach().cpu().numpy() if torch.is_tensor(mean) else np.asarray(mean)).clip(-NORM_CLIP, NORM_CLIP)
     return (a * norm.action_std + norm.action_mean).astype(np.float64)
 
 
@@ -209,8 +209,18 @@ class StudentBatchPolicy:
     every env slot that acts this step. The slots' recurrent states live in one tensor per state key
     (slot-major), gathered and written back by index: no per-slot work on the control-step path."""
 
-    def __init__(self, student: Student, norm: Normalizer, slots: int, device: str = "cpu", explore_std: float = 0.0):
-        self.student, self.norm, self.device = student.eval(), norm, torch.device(device)
+    def __init__(
+        self,
+        student: Student,
+        norm: Normalizer,
+        slots: int,
+        device: str = "cpu",
+        explore_std: float = 0.0,
+        engine: str = "torch",
+    ):
+        check_choice(engine, ENGINES, "engine")
+        # onnxruntime runs on the CPU (a student trained on a GPU is exported from a CPU copy)
+        self.student, self.norm, self.device = student.eval(), norm, torch.device("cpu" if engine == "onnx" else device)
         self.policy_id = f"student/{student.cfg.representation}"
         self._initial = student.representation.initial_state(1, self.device)
         self.state: State = {k: v.repeat(slots, *([1] * (v.dim() - 1))) for k, v in self._initial.items()}
@@ -218,6 +228,14 @@ class StudentBatchPolicy:
         #: Gaussian noise on the mean (normalised units) for training rollouts, from each episode's seed.
         self.explore_std = explore_std
         self.rngs: dict[int, np.random.Generator] = {}
+        self.engine = engine
+        if engine == "onnx":
+            from dwmp_models.export import student_rollout_session
+
+            self._session = student_rollout_session(self.student)
+            self._feeds = [i.name for i in self._session.get_inputs()]  # the inputs the graph uses
+            self._outs = [o.name.removesuffix("_next") for o in self._session.get_outputs()[1:]]
+            self._np_state = {k: v.numpy() for k, v in self.state.items()}  # views: reset() writes through
 
     def reset(self, slot: int, scene: SceneRecord, seed: int) -> None:
         for k, v in self._initial.items():
@@ -228,16 +246,23 @@ class StudentBatchPolicy:
     @torch.inference_mode()
     def act(self, slots: list[int], obs: list[Observation]) -> np.ndarray:
         prop, depth, prev = network_inputs(obs, self.first[slots], self.norm, self.student.depth_shape)
-        t = lambda x: torch.from_numpy(x).to(self.device)
-        idx = torch.as_tensor(slots, device=self.device)
-        x, new = self.student.representation.step({k: v[idx] for k, v in self.state.items()}, t(prop), t(depth), t(prev))
-        for k, v in new.items():
-            self.state[k][idx] = v
+        if self.engine == "onnx":
+            idx = np.asarray(slots)
+            ins = {"prop": prop, "depth": depth, "prev_action": prev, **{k: v[idx] for k, v in self._np_state.items()}}
+            mean, *new = self._session.run(None, {n: ins[n] for n in self._feeds})
+            for k, v in zip(self._outs, new):
+                self._np_state[k][idx] = v
+        else:
+            t = lambda x: torch.from_numpy(x).to(self.device)
+            idx = torch.as_tensor(slots, device=self.device)
+            x, state = self.student.representation.step({k: v[idx] for k, v in self.state.items()}, t(prop), t(depth), t(prev))
+            for k, v in state.items():
+                self.state[k][idx] = v
+            mean, _ = self.student.policy(x)
         self.first[slots] = False
-        mean, _ = self.student.policy(x)
         if self.explore_std > 0:
-            noise = np.stack([self.rngs[s].normal(0.0, self.explore_std, ACTION.size) for s in slots])
-            mean = mean + torch.from_numpy(noise.astype(np.float32)).to(mean.device)
+            noise = np.stack([self.rngs[s].normal(0.0, self.explore_std, ACTION.size) for s in slots]).astype(np.float32)
+            mean = mean + (torch.from_numpy(noise).to(mean.device) if torch.is_tensor(mean) else noise)
         return to_joint_targets(mean, self.norm)
 
 

@@ -108,6 +108,30 @@ def test_batched_slots_act_as_independent_students():
     np.testing.assert_allclose(np.stack(got[1]), alone[1][:6], atol=1e-5)
 
 
+@pytest.mark.parametrize("representation", REPRESENTATIONS)
+def test_the_onnx_engine_acts_as_torch_does(representation):
+    """Rollouts run the exported step in onnxruntime: over slots at different points of their
+    episodes (recurrent state carried, a slot reset mid-way, a subset acting), with exploration
+    noise, the same joint targets as torch."""
+    norm = make_normalizer(seed=3)
+    obs = [_observations(make_episode(8, seed=s, depth_shape=(16, 16))) for s in (5, 6, 7)]
+    student = _student(representation)
+    runs = []
+    for engine in ("torch", "onnx"):
+        p = StudentBatchPolicy(student, norm, 3, explore_std=0.2, engine=engine)
+        for slot in range(3):
+            p.reset(slot, None, slot)
+        acts = []
+        for t in range(8):
+            if t == 4:
+                p.reset(1, None, 9)
+            slots = [0, 1, 2] if t % 3 else [0, 2]
+            acts.append(p.act(slots, [obs[s][t] for s in slots]))
+        runs.append(np.concatenate(acts))
+    np.testing.assert_allclose(runs[1], runs[0], atol=1e-5)
+    assert np.ptp(runs[0], axis=0).max() > 1e-3
+
+
 def test_network_inputs_match_a_dataset_window():
     norm = make_normalizer(seed=1)
     ep = make_episode(6, seed=0, depth_shape=(16, 16))
