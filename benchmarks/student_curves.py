@@ -4,6 +4,7 @@ time (one line per run), the behaviour-cloning loss, and Fig. 4's validation dep
 
     python benchmarks/student_curves.py --run dwmp=runs/student_dwmp [--run nowarmup=runs/student_nowarm] \\
         --out benchmarks/student_curves.png
+    python benchmarks/student_curves.py --run raw=benchmarks/results/student_runs/raw-seed0.jsonl ...
 """
 
 from __future__ import annotations
@@ -19,7 +20,10 @@ import matplotlib.pyplot as plt
 
 
 def read(run: Path) -> list[dict]:
-    return [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines() if ln]
+    """A run's per-iteration metrics: RUN_DIR/metrics.jsonl, or the copy student_eval.py keeps of
+    it (benchmarks/results/student_runs/NAME-seedK.jsonl) once the run itself is gone."""
+    f = run if run.suffix == ".jsonl" else run / "metrics.jsonl"
+    return [json.loads(ln) for ln in f.read_text().splitlines() if ln]
 
 
 def main() -> None:

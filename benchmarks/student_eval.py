@@ -13,6 +13,7 @@ The teacher runs as ``dwmp eval`` runs it (its own gait clock); students run in 
 from __future__ import annotations
 
 import argparse
+import shutil
 import time
 from pathlib import Path
 
@@ -65,6 +66,18 @@ def run_record(run: str, ck: dict, representation: str) -> dict:
     }
 
 
+def keep_metrics(run: Path, name: str, seed: int) -> str | None:
+    """A copy of the run's per-iteration metrics beside the results (student_curves.py reads it):
+    the run directory does not outlive the machine it trained on."""
+    src = run / "metrics.jsonl"
+    if not src.is_file():
+        return None
+    dst = _record.RESULTS_DIR / "student_runs" / f"{name}-seed{seed}.jsonl"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, dst)
+    return _record._rel(str(dst))
+
+
 def table_of(results: list[EpisodeResult]) -> dict:
     return {split: summarise([r for r in results if r.split == split]) for split in SPLITS}
 
@@ -110,6 +123,7 @@ def main() -> None:
         rows[name], walls[name] = table_of(res), time.perf_counter() - t0
         meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
         runs[name] = {**run_record(run, ck, student.cfg.representation), "engine": args.engine}
+        runs[name]["metrics"] = keep_metrics(Path(run), name, runs[name]["seed"])
     for name, t in rows.items():
         for split in SPLITS:
             line = " ".join(f"{f} {t[split][f]['clean_success']:.2f}/{t[split][f]['success']:.2f}" for f in FAMILIES)

@@ -72,21 +72,25 @@ def test_cache_is_keyed_by_the_data(tiny_dataset, tmp_path):
     assert fingerprint(copy) != before
 
 
-def _open_store(args) -> int:
-    path, cache = args
-    return len(FrameStore.open(path, cache_dir=cache).episodes)
-
-
 def test_two_processes_building_one_cache_both_succeed(tiny_dataset, tmp_path):
     """A pretrain and a finetune started together on a new dataset both build its frame cache (one
     crashed on the other's half-built directory); each builds its own, the first finished is kept."""
-    import multiprocessing as mp
+    import subprocess
+    import sys
 
     from dwmp_data.sampler import build_cache
 
     cache = tmp_path / "cache"
-    with mp.get_context("spawn").Pool(2) as pool:
-        counts = pool.map(_open_store, [(tiny_dataset, cache)] * 2)
+    code = "import sys, pathlib; from dwmp_data.sampler import FrameStore; print(len(FrameStore.open(sys.argv[1], pathlib.Path(sys.argv[2])).episodes))"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, str(tiny_dataset), str(cache)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(2)
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err[-500:] for _, err in outs]
+    counts = [int(out) for out, _ in outs]
     first = FrameStore.open(tiny_dataset, cache_dir=cache)
     assert counts == [len(first.episodes)] * 2
     # a build finishing after another: the finished cache stays (its memory maps stay readable)
