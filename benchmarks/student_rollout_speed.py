@@ -64,6 +64,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-episode-s", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved passes of each loop; the best of each is kept")
     _record.add_results_arg(ap, "student_rollout_speed")
     args = ap.parse_args()
     clock = _record.start()
@@ -91,19 +92,24 @@ def main() -> None:
     t0 = time.perf_counter()
     policy("onnx")
     export_s = time.perf_counter() - t0  # once per iteration in finetune-student, not per step
-    eps, t_student = timed(policy("onnx"))
+    eps, _ = timed(policy("onnx"))
     steps = sum(len(e) for e in eps)
     replay = Replay({e.meta.plan_index: e.action for e in eps}, {it.seed: it.index for it in items}, args.envs)
-    eps_r, t_sim = timed(replay)
-    assert [len(e) for e in eps_r] == [len(e) for e in eps], "the replay must retrace the student's episodes"
-    eps_t, t_torch = timed(policy("torch"))
-    _, t_label = timed(policy("onnx"), labels=labeler)
-    rates = {
-        "sim_only": steps / t_sim,
-        "student": steps / t_student,
-        "student_torch": sum(len(e) for e in eps_t) / t_torch,
-        "student_labelled": steps / t_label,
+    loops = {
+        "sim_only": lambda: timed(replay),
+        "student": lambda: timed(policy("onnx")),
+        "student_torch": lambda: timed(policy("torch")),
+        "student_labelled": lambda: timed(policy("onnx"), labels=labeler),
     }
+    best = {}  # the loops interleaved, best of --repeats each: the machine's noise is one-sided
+    for _ in range(args.repeats):
+        for k, run in loops.items():
+            got, t = run()
+            n = sum(len(e) for e in got)
+            if k == "sim_only":
+                assert [len(e) for e in got] == [len(e) for e in eps], "the replay must retrace the student's episodes"
+            best[k] = max(best.get(k, 0.0), n / t)
+    rates = best
     for k, v in rates.items():
         print(f"{k:17s}: {v:8,.0f} env-steps/s")
     ratio = rates["student"] / rates["sim_only"]

@@ -65,8 +65,11 @@ class DreamerRSSM(SequenceWorldModel):
         return self.rssm.feature_dim  # latent_dim * dreamer_classes + deter_dim
 
     def _embed(self, prop, depth):
+        return self._with_prop(self.depth_enc(depth), prop)
+
+    def _with_prop(self, embedding, prop):
         assert prop.shape[-1] == PROP_DIM, f"proprioception {tuple(prop.shape)}, expected last dim {PROP_DIM}"
-        return torch.cat([self.depth_enc(depth), self.prop_enc(symlog(prop))], -1)
+        return torch.cat([embedding, self.prop_enc(symlog(prop))], -1)
 
     def forward(self, batch: Batch):
         st = self.rssm.observe(self._embed(batch.prop, batch.depth), shift_actions(batch.action))
@@ -114,9 +117,12 @@ class DreamerRSSM(SequenceWorldModel):
         h, s = self.rssm.initial(batch, device)
         return {"h": h, "s": s}
 
-    def encode_step(self, state: dict, prop, depth, prev_action):
+    def depth_embedding(self, depth):
+        return self.depth_enc(depth)
+
+    def step_embedded(self, state: dict, prop, embedding, prev_action=None):
         assert prev_action is not None and prev_action.shape[-1] == ACTION_DIM, "the Dreamer baseline needs a_{t-1}"
-        h, s, _, _ = self.rssm.obs_step(state["h"], state["s"], prev_action, self._embed(prop, depth), sample=False)
+        h, s, _, _ = self.rssm.obs_step(state["h"], state["s"], prev_action, self._with_prop(embedding, prop), sample=False)
         return torch.cat([s, h], -1), {"h": h, "s": s}
 
     def transition_modules(self) -> list:
@@ -140,6 +146,9 @@ class FrameVAE(WorldModel):
     def _posterior(self, depth):
         return gaussian_params(self.head(self.encoder(depth)), self.rc.min_std)
 
+    def depth_embedding(self, depth):
+        return self.encoder(depth)
+
     def forward(self, batch: Batch):
         mean, std = self._posterior(batch.depth)
         s = mean + std * torch.randn_like(std)
@@ -160,9 +169,9 @@ class FrameVAE(WorldModel):
     def initial_state(self, batch: int, device=None) -> dict:
         return {}
 
-    def encode_step(self, state: dict, prop, depth, prev_action=None):
+    def step_embedded(self, state: dict, prop, embedding, prev_action=None):
         assert prop.shape[-1] == PROP_DIM, f"proprioception {tuple(prop.shape)}, expected last dim {PROP_DIM}"
-        return torch.cat([prop, self._posterior(depth)[0]], -1), state
+        return torch.cat([prop, gaussian_params(self.head(embedding), self.rc.min_std)[0]], -1), state
 
     def transition_modules(self) -> list:
         return []  # no temporal model

@@ -87,12 +87,13 @@ class DualWorldModel(SequenceWorldModel):
         h, s = self.visual.rssm.initial(batch, device)
         return {"h": h, "s": s, "z_prev": torch.zeros(batch, self.koopman.latent_dim, device=device)}
 
-    def encode_step(self, state: dict, prop: torch.Tensor, depth: torch.Tensor, prev_action=None):
-        """One control step: (B, P) proprio and (B, H, W) depth -> x_t (B, feature_dim) and the new state."""
+    def depth_embedding(self, depth: torch.Tensor) -> torch.Tensor:
+        return self.visual.encoder(depth)
+
+    def step_embedded(self, state: dict, prop: torch.Tensor, embedding: torch.Tensor, prev_action=None):
+        """One control step: (B, P) proprio and the depth's embedding -> x_t (B, feature_dim) and the new state."""
         z = self.koopman.encode(prop)
-        h, s, _post, _ = self.visual.rssm.obs_step(
-            state["h"], state["s"], state["z_prev"], self.visual.encoder(depth), sample=False
-        )
+        h, s, _post, _ = self.visual.rssm.obs_step(state["h"], state["s"], state["z_prev"], embedding, sample=False)
         x = torch.cat([z, s, h], -1)  # Eq. (policy_input): [z_prop, z_vis]
         return x, {"h": h, "s": s, "z_prev": z}
 

@@ -43,21 +43,42 @@ class _StudentStep(nn.Module):
     """One control step of the student: (prop, depth, prev_action, *state) -> (joint targets, *new state);
     the policy's mean, de-normalised inside the graph (clipped as :func:`student.to_joint_targets` does)."""
 
-    def __init__(self, student, norm: Normalizer | None):
+    def __init__(self, student, norm: Normalizer):
         super().__init__()
         self.student = student
         self.state_keys = list(student.representation.initial_state(1))
-        self.denormalise = norm is not None  # None: the normalised mean (rollouts add noise, then clip)
-        if norm is not None:
-            self.register_buffer("a_mean", torch.as_tensor(norm.action_mean, dtype=torch.float32))
-            self.register_buffer("a_std", torch.as_tensor(norm.action_std, dtype=torch.float32))
+        self.register_buffer("a_mean", torch.as_tensor(norm.action_mean, dtype=torch.float32))
+        self.register_buffer("a_std", torch.as_tensor(norm.action_std, dtype=torch.float32))
 
     def forward(self, prop, depth, prev_action, *state):
         x, new = self.student.representation.step(dict(zip(self.state_keys, state)), prop, depth, prev_action)
         mean, _ = self.student.policy(x)
-        if self.denormalise:
-            mean = mean.clamp(-NORM_CLIP, NORM_CLIP) * self.a_std + self.a_mean
-        return (mean, *[new[k] for k in self.state_keys])
+        return (mean.clamp(-NORM_CLIP, NORM_CLIP) * self.a_std + self.a_mean, *[new[k] for k in self.state_keys])
+
+
+class _RolloutEmbedding(nn.Module):
+    """depth -> the representation's embedding of it (rollouts: once per camera frame)."""
+
+    def __init__(self, student):
+        super().__init__()
+        self.representation = student.representation
+
+    def forward(self, depth):
+        return self.representation.embedding(depth)
+
+
+class _RolloutStep(nn.Module):
+    """(prop, embedding, prev_action, *state) -> (the policy's *normalised* mean, *new state):
+    rollouts add their exploration noise, then clip and de-normalise, as the torch path does."""
+
+    def __init__(self, student):
+        super().__init__()
+        self.student = student
+        self.state_keys = list(student.representation.initial_state(1))
+
+    def forward(self, prop, embedding, prev_action, *state):
+        x, new = self.student.representation.step_embedded(dict(zip(self.state_keys, state)), prop, embedding, prev_action)
+        return (self.student.policy(x)[0], *[new[k] for k in self.state_keys])
 
 
 def example_inputs(model: WorldModel) -> dict[str, torch.Tensor]:
@@ -71,16 +92,9 @@ def _inputs(depth_shape, state: dict) -> dict[str, torch.Tensor]:
     return ins
 
 
-def _export(
-    step: nn.Module, ins: dict, out_name: str, path: Path | str, metadata: dict | None = None, dynamic_batch: bool = False
-) -> list[str]:
+def _export(step: nn.Module, ins: dict, out_name: str, path: Path | str, metadata: dict | None = None) -> list[str]:
     names = ["prop", "depth", "prev_action", *step.state_keys]
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings():
-        # the modules' shape asserts read tensor shapes, constant for a traced graph by design
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter's notice: chosen (below)
-        _trace(step, ins, names, out_name, path, dynamic_batch)
+    _trace(step, {n: ins[n] for n in names}, [out_name, *[f"{k}_next" for k in step.state_keys]], path)
     import onnx
 
     graph = onnx.load(str(path))
@@ -91,20 +105,28 @@ def _export(
     return [i.name for i in graph.graph.input]
 
 
-def _trace(step: nn.Module, ins: dict, names: list[str], out_name: str, path: Path | str, dynamic_batch: bool = False) -> None:
-    outs = [out_name, *[f"{k}_next" for k in step.state_keys]]
-    if dynamic_batch:  # traced at batch 2 so that no size-1 dimension is mistaken for the batch's
+def _trace(
+    module: nn.Module, ins: dict[str, torch.Tensor], outs: list[str], path: Path | str, dynamic_batch: bool = False
+) -> None:
+    """``module(*ins.values())`` traced to ONNX at ``path``, inputs and outputs named (batch axis
+    dynamic on request: traced at batch 2, so that no size-1 dimension is taken for the batch's)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if dynamic_batch:
         ins = {k: v.repeat(2, *([1] * (v.dim() - 1))) for k, v in ins.items()}
-    torch.onnx.export(
-        step,
-        tuple(ins[n] for n in names),
-        str(path),
-        input_names=names,
-        output_names=outs,
-        opset_version=17,
-        dynamo=False,
-        dynamic_axes={n: {0: "batch"} for n in names + outs} if dynamic_batch else None,
-    )
+    with warnings.catch_warnings():
+        # the modules' shape asserts read tensor shapes, constant for a traced graph by design
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter's notice: chosen here
+        torch.onnx.export(
+            module,
+            tuple(ins.values()),
+            str(path),
+            input_names=list(ins),
+            output_names=outs,
+            opset_version=17,
+            dynamo=False,
+            dynamic_axes={n: {0: "batch"} for n in [*ins, *outs]} if dynamic_batch else None,
+        )
 
 
 def export_step_onnx(model: WorldModel, path: Path | str) -> list[str]:
@@ -127,22 +149,30 @@ def export_student_onnx(student, norm: Normalizer, path: Path | str) -> list[str
     return _export(step, ins, "joint_targets", path, meta)
 
 
-def student_rollout_session(student, threads: int = 1):
-    """The student's step as an onnxruntime session over any batch of env slots, giving the
-    *normalised* mean (rollouts add their exploration noise, then clip and de-normalise, as the torch
-    path does). What lockstep rollouts run: ~2.3x faster than torch eager at 16 slots (per-op
-    overhead), equal to it within 1e-6. Exported afresh from the current weights (~2 s)."""
+def student_rollout_sessions(student, threads: int = 1):
+    """(embedding session, step session): the student's step split where the image enters, as
+    onnxruntime sessions over any batch of env slots. Lockstep rollouts run the image's part once
+    per camera frame and the rest every step (:class:`student.StudentBatchPolicy`, ``engine="onnx"``);
+    exported afresh from the current weights (~2 s), equal to torch within 1e-6."""
     import copy
     import tempfile
 
     if next(student.parameters()).device.type != "cpu":
         student = copy.deepcopy(student).cpu()
-    step = _StudentStep(student.eval(), None)
-    ins = _inputs(student.depth_shape, student.representation.initial_state(1))
+    student = student.eval()
+    rep = student.representation
+    h, w = student.depth_shape
+    depth = torch.zeros(1, h, w)
+    with torch.no_grad():
+        emb = rep.embedding(depth)
+    step = _RolloutStep(student)
+    step_ins = {"prop": torch.zeros(1, PROP_DIM), "embedding": emb, "prev_action": torch.zeros(1, ACTION_DIM)}
+    step_ins.update(rep.initial_state(1))
     with tempfile.TemporaryDirectory(prefix="dwmp-student-") as d:
-        path = Path(d) / "student_rollout.onnx"
-        _export(step, ins, "mean", path, dynamic_batch=True)
-        return onnx_session(path, threads)  # the graph is read into the session: the file may go
+        _trace(_RolloutEmbedding(student), {"depth": depth}, ["embedding"], Path(d) / "embedding.onnx", True)
+        _trace(step, step_ins, ["mean", *[f"{k}_next" for k in step.state_keys]], Path(d) / "step.onnx", True)
+        # the graphs are read into the sessions: the files may go
+        return onnx_session(Path(d) / "embedding.onnx", threads), onnx_session(Path(d) / "step.onnx", threads)
 
 
 def onnx_session(path: Path | str, threads: int = 1):

@@ -59,9 +59,17 @@ class Representation(nn.Module, abc.ABC):
     @abc.abstractmethod
     def initial_state(self, batch: int, device=None) -> State: ...
 
-    @abc.abstractmethod
     def step(self, state: State, prop, depth, prev_action) -> tuple[torch.Tensor, State]:
         """(B, P), (B, H, W), (B, A) a_{t-1} -> x_t (B, F) and the new state."""
+        return self.step_embedded(state, prop, self.embedding(depth), prev_action)
+
+    @abc.abstractmethod
+    def embedding(self, depth) -> torch.Tensor:
+        """(B, H, W) -> (B, E): what a step reads of the image (computed once per camera frame in rollouts)."""
+
+    @abc.abstractmethod
+    def step_embedded(self, state: State, prop, embedding, prev_action) -> tuple[torch.Tensor, State]:
+        """:meth:`step` from :meth:`embedding`'s output."""
 
     @abc.abstractmethod
     def windows(self, batch: Batch) -> torch.Tensor:
@@ -97,8 +105,11 @@ class WorldModelFeatures(Representation):
     def _swap(self, x: torch.Tensor, prop: torch.Tensor) -> torch.Tensor:
         return torch.cat([prop, x[..., self._d_k :]], -1) if self.drop_koopman else x
 
-    def step(self, state, prop, depth, prev_action):
-        x, state = self.model.encode_step(state, prop, depth, prev_action)
+    def embedding(self, depth):
+        return self.model.depth_embedding(depth)
+
+    def step_embedded(self, state, prop, embedding, prev_action):
+        x, state = self.model.step_embedded(state, prop, embedding, prev_action)
         return self._swap(x, prop), state
 
     def windows(self, batch: Batch) -> torch.Tensor:
@@ -124,15 +135,18 @@ class RawFeatures(Representation):
     def initial_state(self, batch: int, device=None) -> State:
         return {}
 
-    def _x(self, prop, depth):
+    def _x(self, prop, embedding):
         assert prop.shape[-1] == PROP_DIM, f"proprioception {tuple(prop.shape)}, expected last dim {PROP_DIM}"
-        return torch.cat([prop, self.embed(self.encoder(depth))], -1)
+        return torch.cat([prop, self.embed(embedding)], -1)
 
-    def step(self, state, prop, depth, prev_action):
-        return self._x(prop, depth), state
+    def embedding(self, depth):
+        return self.encoder(depth)
+
+    def step_embedded(self, state, prop, embedding, prev_action):
+        return self._x(prop, embedding), state
 
     def windows(self, batch: Batch) -> torch.Tensor:
-        return self._x(batch.prop, batch.depth)
+        return self._x(batch.prop, self.encoder(batch.depth))
 
 
 class Student(nn.Module):
@@ -173,17 +187,27 @@ class Student(nn.Module):
 def network_inputs(obs: list[Observation], first: np.ndarray, norm: Normalizer, depth_shape: tuple[int, int]):
     """Normalised (prop, depth, prev_action) arrays (n, ...) from live observations, exactly as a dataset
     window gives them (depth through millimetres; a_{t-1} = 0 on an episode's first step, as in training)."""
+    prop, prev = prop_inputs(obs, first, norm)
+    return prop, depth_inputs(obs, depth_shape), prev
+
+
+def prop_inputs(obs: list[Observation], first: np.ndarray, norm: Normalizer) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`network_inputs`' normalised proprioception and a_{t-1}."""
     state = np.stack([o.state for o in obs])
     target = np.stack([o.target for o in obs])
     assert state.shape[1] == STATE.size, f"state {state.shape}"
+    prev = norm.action(STATE.get(state, "prev_action"))
+    prev[np.asarray(first, bool)] = 0.0
+    return norm.prop(state, target), prev.astype(np.float32)
+
+
+def depth_inputs(obs: list[Observation], depth_shape: tuple[int, int]) -> np.ndarray:
+    """:func:`network_inputs`' depth, (n, H, W) in [0, 1] through millimetres."""
     for o in obs:
         if o.depth is None or o.depth.shape != tuple(depth_shape):
             got = "no depth image (drop --no-depth)" if o.depth is None else f"depth {o.depth.shape}"
             raise UsageError(f"the student sees depth {tuple(depth_shape)}; the environment gives {got}")
-    depth = depth_unit(depth_to_mm(np.stack([o.depth for o in obs])))
-    prev = norm.action(STATE.get(state, "prev_action"))
-    prev[np.asarray(first, bool)] = 0.0
-    return norm.prop(state, target), depth, prev.astype(np.float32)
+    return depth_unit(depth_to_mm(np.stack([o.depth for o in obs])))
 
 
 def to_joint_targets(mean: torch.Tensor, norm: Normalizer) -> np.ndarray:
@@ -230,29 +254,37 @@ class StudentBatchPolicy:
         self.rngs: dict[int, np.random.Generator] = {}
         self.engine = engine
         if engine == "onnx":
-            from dwmp_models.export import student_rollout_session
+            from dwmp_models.export import student_rollout_sessions
 
-            self._session = student_rollout_session(self.student)
+            self._embed_session, self._session = student_rollout_sessions(self.student)
             self._feeds = [i.name for i in self._session.get_inputs()]  # the inputs the graph uses
             self._outs = [o.name.removesuffix("_next") for o in self._session.get_outputs()[1:]]
             self._np_state = {k: v.numpy() for k, v in self.state.items()}  # views: reset() writes through
+            # each slot's image embedding and the frame it was computed from: a camera frame lasts
+            # several control steps (DepthConfig.every), its embedding is computed once
+            self._frames: list[np.ndarray | None] = [None] * slots
+            self._embedding: np.ndarray | None = None
 
     def reset(self, slot: int, scene: SceneRecord, seed: int) -> None:
         for k, v in self._initial.items():
             self.state[k][slot] = v[0]
         self.first[slot] = True
         self.rngs[slot] = np.random.default_rng([seed, 32452843])
+        if self.engine == "onnx":
+            self._frames[slot] = None
 
     @torch.inference_mode()
     def act(self, slots: list[int], obs: list[Observation]) -> np.ndarray:
-        prop, depth, prev = network_inputs(obs, self.first[slots], self.norm, self.student.depth_shape)
         if self.engine == "onnx":
+            prop, prev = prop_inputs(obs, self.first[slots], self.norm)
             idx = np.asarray(slots)
-            ins = {"prop": prop, "depth": depth, "prev_action": prev, **{k: v[idx] for k, v in self._np_state.items()}}
+            ins = {"prop": prop, "embedding": self._embeddings(slots, obs), "prev_action": prev}
+            ins.update({k: v[idx] for k, v in self._np_state.items()})
             mean, *new = self._session.run(None, {n: ins[n] for n in self._feeds})
             for k, v in zip(self._outs, new):
                 self._np_state[k][idx] = v
         else:
+            prop, depth, prev = network_inputs(obs, self.first[slots], self.norm, self.student.depth_shape)
             t = lambda x: torch.from_numpy(x).to(self.device)
             idx = torch.as_tensor(slots, device=self.device)
             x, state = self.student.representation.step({k: v[idx] for k, v in self.state.items()}, t(prop), t(depth), t(prev))
@@ -264,6 +296,22 @@ class StudentBatchPolicy:
             noise = np.stack([self.rngs[s].normal(0.0, self.explore_std, ACTION.size) for s in slots]).astype(np.float32)
             mean = mean + (torch.from_numpy(noise).to(mean.device) if torch.is_tensor(mean) else noise)
         return to_joint_targets(mean, self.norm)
+
+    def _embeddings(self, slots: list[int], obs: list[Observation]) -> np.ndarray:
+        """(len(slots), E): the slots' image embeddings, computed only for images not seen before."""
+        new = [
+            i
+            for i, (s, o) in enumerate(zip(slots, obs))
+            if self._frames[s] is None or not np.array_equal(self._frames[s], o.depth)
+        ]
+        if new:
+            e = self._embed_session.run(None, {"depth": depth_inputs([obs[i] for i in new], self.student.depth_shape)})[0]
+            if self._embedding is None:
+                self._embedding = np.zeros((len(self._frames), e.shape[1]), np.float32)
+            for i, row in zip(new, e):
+                self._embedding[slots[i]] = row
+                self._frames[slots[i]] = obs[i].depth.copy()
+        return self._embedding[np.asarray(slots)]
 
 
 class StudentPolicy:

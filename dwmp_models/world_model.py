@@ -69,11 +69,22 @@ class WorldModel(nn.Module, abc.ABC):
         """x_t at every step of windows (B, T, feature_dim), each window started from :meth:`initial_state`:
         the same features :meth:`encode_step` streams (what the student is trained on offline)."""
 
-    @abc.abstractmethod
     def encode_step(
         self, state: State, prop: torch.Tensor, depth: torch.Tensor, prev_action: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, State]:
         """One control step: (B, P) proprio, (B, H, W) depth, (B, A) a_{t-1} -> x_t (B, feature_dim), new state."""
+        return self.step_embedded(state, prop, self.depth_embedding(depth), prev_action)
+
+    @abc.abstractmethod
+    def depth_embedding(self, depth: torch.Tensor) -> torch.Tensor:
+        """(B, H, W) depth -> (B, E): the part of a step that reads the image alone. The camera
+        delivers a frame every few control steps, so lockstep rollouts compute it once per frame."""
+
+    @abc.abstractmethod
+    def step_embedded(
+        self, state: State, prop: torch.Tensor, embedding: torch.Tensor, prev_action: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, State]:
+        """:meth:`encode_step` from :meth:`depth_embedding`'s output instead of the image."""
 
     # ------------------------------------------------------------ what the student freezes
     @abc.abstractmethod

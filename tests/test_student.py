@@ -112,13 +112,22 @@ def test_batched_slots_act_as_independent_students():
 def test_the_onnx_engine_acts_as_torch_does(representation):
     """Rollouts run the exported step in onnxruntime: over slots at different points of their
     episodes (recurrent state carried, a slot reset mid-way, a subset acting), with exploration
-    noise, the same joint targets as torch."""
+    noise, the same joint targets as torch. A camera frame held over several steps (as the env
+    holds it) is embedded once."""
+    import dataclasses
+
     norm = make_normalizer(seed=3)
     obs = [_observations(make_episode(8, seed=s, depth_shape=(16, 16))) for s in (5, 6, 7)]
+    # the camera's frame held for 3 control steps (a copy: equal content is what counts)
+    obs = [[dataclasses.replace(o, depth=ob[t - t % 3].depth.copy()) for t, o in enumerate(ob)] for ob in obs]
     student = _student(representation)
     runs = []
     for engine in ("torch", "onnx"):
         p = StudentBatchPolicy(student, norm, 3, explore_std=0.2, engine=engine)
+        if engine == "onnx":
+            embedded = []
+            run = p._embed_session.run
+            p._embed_session = type("Counting", (), {"run": lambda self, o, feed: embedded.append(len(feed["depth"])) or run(o, feed)})()
         for slot in range(3):
             p.reset(slot, None, slot)
         acts = []
@@ -130,6 +139,8 @@ def test_the_onnx_engine_acts_as_torch_does(representation):
         runs.append(np.concatenate(acts))
     np.testing.assert_allclose(runs[1], runs[0], atol=1e-5)
     assert np.ptp(runs[0], axis=0).max() > 1e-3
+    # 21 slot-steps act, on 3 + 3 + 2 distinct frames, plus slot 1's new episode at step 4 (frame 3 again)
+    assert sum(embedded) == 9, embedded
 
 
 def test_network_inputs_match_a_dataset_window():
