@@ -13,6 +13,7 @@ The teacher runs as ``dwmp eval`` runs it (its own gait clock); students run in 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import time
 from pathlib import Path
@@ -61,9 +62,17 @@ def run_record(run: str, ck: dict, representation: str) -> dict:
         "representation": representation,
         "seed": seed,
         "best_iteration": ck["iteration"],
+        "iterations_run": iterations_run(Path(run)),
         "teacher_dataset": ck["teacher_dataset"]["identity"],
         "setup": {"finetune": ft, "student": st["student"], "env": st["env"], "world_model": ck.get("world_model_config")},
     }
+
+
+def iterations_run(run: Path) -> int | None:
+    """The last iteration the run finished (a run stopped early has fewer than it was set to)."""
+    f = run / "metrics.jsonl"
+    lines = [ln for ln in f.read_text().splitlines() if ln] if f.is_file() else []
+    return json.loads(lines[-1])["iteration"] if lines else None
 
 
 def keep_metrics(run: Path, name: str, seed: int) -> str | None:
@@ -121,7 +130,9 @@ def main() -> None:
             eps = run_episodes(StudentBatchPolicy(student, norm, args.envs, engine=args.engine), items, env_cfg, args.envs, 2)
         res = [EpisodeResult.of(e.meta) for e in eps]
         rows[name], walls[name] = table_of(res), time.perf_counter() - t0
-        meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
+        done, planned = iterations_run(Path(run)), ck["settings"]["finetune"]["iterations"]
+        stopped = f", stopped after {done} of {planned} iterations" if done is not None and done < planned else ""
+        meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']}{stopped})"
         runs[name] = {**run_record(run, ck, student.cfg.representation), "engine": args.engine}
         runs[name]["metrics"] = keep_metrics(Path(run), name, runs[name]["seed"])
     for name, t in rows.items():

@@ -70,8 +70,8 @@ def merge(evals: list[tuple[Path, dict]]) -> dict:
             if len(known) < len(rs):
                 raise TableError(f"{name}: {len(rs)} runs, not all with their training setup recorded; re-evaluate them")
             for x in known[1:]:
-                for k in ("teacher_dataset", "setup", "representation"):
-                    if x[k] != known[0][k]:
+                for k in ("teacher_dataset", "setup", "representation", "iterations_run"):
+                    if x.get(k) != known[0].get(k):
                         raise TableError(
                             f"{name}: runs {known[0]['run']} and {x['run']} differ in {k}; give them different names"
                         )
