@@ -231,7 +231,9 @@ def torch_threads(n: int):
 class StudentBatchPolicy:
     """The student behind :class:`dwmp_data.vec_rollout.BatchPolicy`: one batched forward pass for
     every env slot that acts this step. The slots' recurrent states live in one tensor per state key
-    (slot-major), gathered and written back by index: no per-slot work on the control-step path."""
+    (slot-major), gathered and written back by index: no per-slot work on the control-step path.
+    ``engine="onnx"`` runs the step exported to onnxruntime (torch's per-op overhead dominates these
+    small networks at a few slots), the image's part once per camera frame."""
 
     def __init__(
         self,
