@@ -108,6 +108,17 @@ def test_batched_slots_act_as_independent_students():
     np.testing.assert_allclose(np.stack(got[1]), alone[1][:6], atol=1e-5)
 
 
+class _CountingSession:
+    """An onnxruntime session that records the batch size of every call."""
+
+    def __init__(self, session):
+        self.session, self.batches = session, []
+
+    def run(self, outputs, feed):
+        self.batches.append(len(feed["depth"]))
+        return self.session.run(outputs, feed)
+
+
 @pytest.mark.parametrize("representation", REPRESENTATIONS)
 def test_the_onnx_engine_acts_as_torch_does(representation):
     """Rollouts run the exported step in onnxruntime: over slots at different points of their
@@ -125,9 +136,7 @@ def test_the_onnx_engine_acts_as_torch_does(representation):
     for engine in ("torch", "onnx"):
         p = StudentBatchPolicy(student, norm, 3, explore_std=0.2, engine=engine)
         if engine == "onnx":
-            embedded = []
-            run = p._embed_session.run
-            p._embed_session = type("Counting", (), {"run": lambda self, o, feed: embedded.append(len(feed["depth"])) or run(o, feed)})()
+            p._embed_session = counting = _CountingSession(p._embed_session)
         for slot in range(3):
             p.reset(slot, None, slot)
         acts = []
@@ -140,7 +149,7 @@ def test_the_onnx_engine_acts_as_torch_does(representation):
     np.testing.assert_allclose(runs[1], runs[0], atol=1e-5)
     assert np.ptp(runs[0], axis=0).max() > 1e-3
     # 21 slot-steps act, on 3 + 3 + 2 distinct frames, plus slot 1's new episode at step 4 (frame 3 again)
-    assert sum(embedded) == 9, embedded
+    assert sum(counting.batches) == 9, counting.batches
 
 
 def test_network_inputs_match_a_dataset_window():
