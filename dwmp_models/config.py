@@ -346,7 +346,7 @@ class FinetuneConfig:
     engine: str = setting(
         "onnx",
         "What runs the student during rollouts and evaluations: onnx (its step exported afresh each "
-        "iteration, onnxruntime on one CPU thread, whatever --device trains) | torch. The same actions within 1e-6.",
+        "iteration, onnxruntime on one CPU thread, whatever --device trains) | torch. The same actions within 1e-5.",
     )
 
     def __post_init__(self):

@@ -153,7 +153,7 @@ def student_rollout_sessions(student, threads: int = 1):
     """(embedding session, step session): the student's step split where the image enters, as
     onnxruntime sessions over any batch of env slots. Lockstep rollouts run the image's part once
     per camera frame and the rest every step (:class:`student.StudentBatchPolicy`, ``engine="onnx"``);
-    exported afresh from the current weights (~2 s), equal to torch within 1e-6."""
+    exported afresh from the current weights (~2 s), equal to torch within 1e-5."""
     import copy
     import tempfile
 
@@ -161,13 +161,12 @@ def student_rollout_sessions(student, threads: int = 1):
         student = copy.deepcopy(student).cpu()
     student = student.eval()
     rep = student.representation
-    h, w = student.depth_shape
-    depth = torch.zeros(1, h, w)
+    ins = _inputs(student.depth_shape, rep.initial_state(1))  # prop, depth, prev_action, *state
+    depth = ins.pop("depth")
     with torch.no_grad():
         emb = rep.embedding(depth)
     step = _RolloutStep(student)
-    step_ins = {"prop": torch.zeros(1, PROP_DIM), "embedding": emb, "prev_action": torch.zeros(1, ACTION_DIM)}
-    step_ins.update(rep.initial_state(1))
+    step_ins = {"prop": ins.pop("prop"), "embedding": emb, **ins}  # _RolloutStep's argument order
     with tempfile.TemporaryDirectory(prefix="dwmp-student-") as d:
         _trace(_RolloutEmbedding(student), {"depth": depth}, ["embedding"], Path(d) / "embedding.onnx", True)
         _trace(step, step_ins, ["mean", *[f"{k}_next" for k in step.state_keys]], Path(d) / "step.onnx", True)
