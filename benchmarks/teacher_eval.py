@@ -5,7 +5,7 @@ Clean success (reached the target without touching an obstacle, the paper's coun
 success with contacts allowed is beside it, and the contact breakdown says which robot bodies touched
 which obstacles. Contact does not end an episode here, so one run gives both rates.
 
-    python benchmarks/teacher_eval.py [--episodes 20] [--hard-episodes 10]
+    python benchmarks/teacher_eval.py [--episodes 20] [--hard-episodes 10] [--policy teacher+none]
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ import argparse
 
 import _record
 
+from cli.policies import make_policy
 from dwmp_data.rollout import contact_summary, evaluate, summarise
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import FAMILIES
-from dwmp_data.teachers.teacher import PrivilegedTeacher
 
 #: Beyond the default: (family, difficulty, what it is).
 HARD = [
@@ -36,10 +36,11 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--hard-episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--policy", default="teacher", help="teacher spec (teacher+none: no bar residual)")
     _record.add_results_arg(ap, "teacher_eval")
     args = ap.parse_args()
     clock = _record.start()
-    teacher, cfg = PrivilegedTeacher(), EnvConfig()
+    teacher, cfg = make_policy(args.policy), EnvConfig()
     rows = []
     for split in ("seen", "unseen"):
         res = evaluate(teacher, list(FAMILIES), split, args.episodes, args.seed, 0.0, cfg)
@@ -59,7 +60,8 @@ def main() -> None:
             f"| {r['family']} | {r['split']} | {r['difficulty']:.1f} ({r['what']}) | {r['episodes']} | {r['clean_success']:.2f} "
             f"| {r['success']:.2f} | {r['contact']:.2f} | {r['fall']:.2f} | {r['timeout']:.2f} |"
         )
-    _record.write(args.results, "teacher_eval", args, {"rows": rows, "target_success": TARGET_SUCCESS}, clock)
+    extra = {"rows": rows, "target_success": TARGET_SUCCESS, "policy_id": teacher.policy_id}
+    _record.write(args.results, "teacher_eval", args, extra, clock)
 
 
 if __name__ == "__main__":

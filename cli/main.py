@@ -13,6 +13,7 @@ from cli.mcap_cmd import export_mcap_command, import_mcap_command
 from cli.pretrain_cmd import eval_wm_command, pretrain_command
 from cli.scene_cmd import scene_command
 from cli.student_cmd import export_onnx_command, finetune_student_command
+from cli.teacher_cmd import train_bar_teacher_command
 
 app = typer.Typer(
     name="dwmp",
@@ -31,6 +32,7 @@ app.command("pretrain")(pretrain_command)
 app.command("eval-wm")(eval_wm_command)
 app.command("finetune-student")(finetune_student_command)
 app.command("export-onnx")(export_onnx_command)
+app.command("train-bar-teacher")(train_bar_teacher_command)
 app.add_typer(dataset_app, name="dataset")
 app.add_typer(inspect_app, name="inspect")
 

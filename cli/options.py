@@ -1,6 +1,6 @@
 """Typer options generated from config dataclasses, so each default and help text is written once.
 
-A config field made with :func:`dwmp_models.config.setting` carries its help text and range in its
+A config field made with :func:`dwmp_data.settings.setting` carries its help text and range in its
 metadata. :func:`with_configs` gives a command one option per field of each :class:`Group` and calls
 it with the built configs instead. Tuples are comma lists on the command line ("8,16,32,64"),
 ``tuple | None`` an optional comma list, bools ``--x/--no-x`` flags. A group names the fields a
@@ -27,10 +27,10 @@ from dwmp_data.assets import POLICIES
 from dwmp_data.collect import CONTACT_TERMINATES
 from dwmp_data.errors import UsageError
 from dwmp_data.policy import Policy
+from dwmp_data.settings import check_settings, setting
 from dwmp_data.sim.depth import DepthConfig, DepthNoise
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import FAMILIES, check_split, parse_families
-from dwmp_models.config import check_settings, setting
 
 
 def _tuple_args(tp) -> tuple | None:
@@ -114,7 +114,7 @@ class Group:
     def parameter(self, f: Field) -> inspect.Parameter:
         tp = typing.get_type_hints(self.cls)[f.name]
         meta, name = f.metadata, self.option(f)
-        assert meta.get("help"), f"{self.cls.__name__}.{f.name} has no help text (use dwmp_models.config.setting)"
+        assert meta.get("help"), f"{self.cls.__name__}.{f.name} has no help text (use dwmp_data.settings.setting)"
         kw: dict[str, Any] = {"help": self.help(f), "rich_help_panel": self.panel}
         if tp is bool:
             decls, annotation = (f"{name}/--no-{name[2:]}",), bool
@@ -170,7 +170,11 @@ def with_configs(**groups: Group) -> Callable:
 class RolloutOptions:
     """What ``dwmp collect`` and ``dwmp eval`` share: the policy, the scenes and the simulated sensors."""
 
-    policy: str = setting("teacher", f"Policy spec: 'teacher' or 'teacher:<walking policy>' ({' | '.join(sorted(POLICIES))}).")
+    policy: str = setting(
+        "teacher",
+        f"Policy spec: 'teacher' or 'teacher:<walking policy>' ({' | '.join(sorted(POLICIES))}), with its shipped bar residual; "
+        "'+none' for the walking policy alone at bars, '+FILE.onnx' for a residual of `dwmp train-bar-teacher` (e.g. an earlier checkpoint).",
+    )
     scenes: str = setting(",".join(FAMILIES), "Comma-separated obstacle families (collect visits them round-robin).")
     split: str = setting("seen", "Scene split: seen | unseen (held-out layouts).")
     seed: int = setting(0, "Base seed; scene seeds count up from it (same seed, same episodes).", min=0)

@@ -1,7 +1,9 @@
 """Resolve a ``--policy`` spec to a picklable factory of :class:`dwmp_data.policy.Policy`.
 
 One registry for ``dwmp eval`` and ``dwmp collect``:
-- ``teacher[:<walking policy>]`` — the privileged teacher (``fastsac`` by default, or ``ppo``);
+- ``teacher[:<walking policy>][+<bar residual>]`` — the privileged teacher (``fastsac`` by default,
+  or ``ppo``), with its bar-crossing residual (the shipped one by default; ``+none`` for the walking
+  policy alone at bars, ``+runs/X/residual.onnx`` for one of ``dwmp train-bar-teacher``);
 - ``student:<RUN_DIR>[@last]`` — a ``dwmp finetune-student`` run (its best checkpoint, or the last).
 
 A factory (not an instance) because collection builds the policy inside each worker process.
@@ -16,22 +18,37 @@ from pathlib import Path
 from dwmp_data.assets import POLICIES
 from dwmp_data.errors import MissingError, UsageError
 from dwmp_data.policy import Policy
+from dwmp_data.teachers.bar_residual import RESIDUAL_DIR, residual_path
 from dwmp_data.teachers.exploration import parse_levels
-from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
+from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig, default_bar_residual
 
 POLICY_KINDS = ("teacher", "student")
 DEFAULT_WALKING = "fastsac"
 
 
-def walking_policy_of(spec: str) -> str:
-    """The walking policy of a ``teacher[:<walking policy>]`` spec."""
-    kind, _, arg = spec.partition(":")
+def teacher_config_of(spec: str) -> TeacherConfig:
+    """The teacher of a ``teacher[:<walking policy>][+<bar residual>]`` spec."""
+    head, plus, residual = spec.partition("+")
+    kind, _, arg = head.partition(":")
     if kind != "teacher":
-        raise UsageError(f"expected a teacher spec ('teacher' or 'teacher:<walking policy>'), got {spec!r}")
+        raise UsageError(f"expected a teacher spec ('teacher', 'teacher:<walking policy>', 'teacher+none'), got {spec!r}")
     walking = arg or DEFAULT_WALKING
     if walking not in POLICIES:
         raise UsageError(f"unknown walking policy {walking!r} in {spec!r}; choose from {', '.join(sorted(POLICIES))}")
-    return walking
+    if not plus:
+        bar = default_bar_residual(walking)
+    elif residual == "none":
+        bar = None
+    elif not residual:
+        raise UsageError(f"{spec!r}: name the bar residual after '+' (a shipped name, an .onnx file, or none)")
+    else:
+        bar = residual
+        if not residual_path(bar).is_file():
+            known = ", ".join(sorted(p.stem for p in RESIDUAL_DIR.glob("*.onnx"))) or "none shipped"
+            raise MissingError(
+                f"{spec!r}: no bar residual {residual_path(bar)} ({known}; train one with `dwmp train-bar-teacher`)"
+            )
+    return TeacherConfig(walking_policy=walking, bar_residual=bar)
 
 
 def _student(run: str, which: str) -> Policy:
@@ -58,7 +75,7 @@ def policy_factory(spec: str, exploration: str = "0") -> Callable[[], Policy]:
         if exploration not in ("0", ""):
             raise UsageError("exploration levels perturb the teacher; a student policy takes --exploration 0")
         return functools.partial(_student, run, which or "best")
-    return functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking_policy_of(spec)), parse_levels(exploration))
+    return functools.partial(PrivilegedTeacher, teacher_config_of(spec), parse_levels(exploration))
 
 
 def make_policy(spec: str, exploration: str = "0") -> Policy:

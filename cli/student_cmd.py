@@ -9,7 +9,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from cli.common import console, friendly, out
 from cli.options import Group, RolloutOptions, with_configs
-from cli.policies import walking_policy_of
+from cli.policies import teacher_config_of
 from dwmp_models.config import FinetuneConfig, StudentConfig
 
 #: The student's training scenes and sensors; the teacher spec names the walking policy that labels its states.
@@ -55,6 +55,8 @@ def finetune_student_command(
     """
     from dwmp_models.finetune import finetune_student
 
+    teacher = teacher_config_of(rollout.policy)
+
     columns = (
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -94,7 +96,8 @@ def finetune_student_command(
                 rollout.env_config(),
                 student_dataset=student_dataset,
                 resume=resume,
-                walking_policy=walking_policy_of(rollout.policy),
+                walking_policy=teacher.walking_policy,
+                bar_residual=teacher.bar_residual,
                 on_iteration=on_iteration,
                 log=console.print,
             )

@@ -8,10 +8,11 @@ model configs it derives are imported on use), so the CLI builds its options wit
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
-from typing import TYPE_CHECKING, Any
+from dataclasses import asdict, dataclass, fields
+from typing import TYPE_CHECKING
 
 from dwmp_data.errors import UsageError
+from dwmp_data.settings import check_settings, setting
 from dwmp_data.spec import DEPTH_SHAPE
 
 if TYPE_CHECKING:
@@ -21,20 +22,6 @@ if TYPE_CHECKING:
 MODEL_KINDS = ("dwmp", "dreamer", "vae")
 EVAL_PARTS = ("val", "train", "all")  # the episode parts of dwmp_data.sampler.WindowSampler
 DEVICES = ("cpu", "cuda")
-
-
-def setting(default: Any, help: str, *, min: float | None = None, max: float | None = None) -> Any:
-    """A config field with its ``--help`` text and optional inclusive range (read by cli/options.py)."""
-    return field(default=default, metadata={"help": help, "min": min, "max": max})
-
-
-def check_settings(cfg) -> None:
-    """Raise UsageError naming the first field of ``cfg`` outside its :func:`setting` range."""
-    for f in fields(cfg):
-        lo, hi, v = f.metadata.get("min"), f.metadata.get("max"), getattr(cfg, f.name)
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            rng = f"in [{lo}, {hi}]" if lo is not None and hi is not None else f">= {lo}" if lo is not None else f"<= {hi}"
-            raise UsageError(f"{f.name} must be {rng}, got {v}")
 
 
 def check_choice(value: str, choices: tuple[str, ...], what: str) -> None:

@@ -134,7 +134,7 @@ def rollout(
     items: list[PlanItem],
     env_cfg: EnvConfig,
     cfg: FinetuneConfig,
-    walking_policy: str,
+    teacher_cfg: TeacherConfig,
     labels: bool = True,
     beta: float = 0.0,
     explore_std: float = 0.0,
@@ -143,7 +143,7 @@ def rollout(
     ``beta``: the share of steps where the label is executed instead; ``explore_std``: noise on the mean."""
     envs = min(cfg.envs, len(items))
     policy = StudentBatchPolicy(student, norm, envs, cfg.device, explore_std=explore_std, engine=cfg.engine)
-    labeler = functools.partial(PrivilegedTeacher, TeacherConfig(walking_policy=walking_policy)) if labels else None
+    labeler = functools.partial(PrivilegedTeacher, teacher_cfg) if labels else None
     with torch_threads(1):
         return run_episodes(policy, items, env_cfg, envs, cfg.threads, labeler=labeler, phase="student", beta=beta)
 
@@ -337,9 +337,9 @@ def eval_items(families: tuple[str, ...], cfg: FinetuneConfig, difficulty: float
     return items
 
 
-def evaluate_student(student, norm, families, cfg: FinetuneConfig, difficulty, env_cfg, walking_policy) -> dict:
+def evaluate_student(student, norm, families, cfg: FinetuneConfig, difficulty, env_cfg, teacher_cfg: TeacherConfig) -> dict:
     """Success and clean success (no obstacle contact, the paper's metric) per split and family."""
-    eps = rollout(student, norm, eval_items(families, cfg, difficulty), env_cfg, cfg, walking_policy, labels=False)
+    eps = rollout(student, norm, eval_items(families, cfg, difficulty), env_cfg, cfg, teacher_cfg, labels=False)
     out = {}
     for split in SPLITS:
         rs = [EpisodeResult.of(e.meta) for e in eps if e.meta.split == split]
@@ -379,6 +379,7 @@ def finetune_student(
     student_dataset: Path | str | None = None,
     resume: bool = False,
     walking_policy: str = "fastsac",
+    bar_residual: str | None = None,
     on_iteration=None,
     log=print,
 ) -> dict:
@@ -397,6 +398,7 @@ def finetune_student(
     if not resume and student_dataset.exists():
         raise ExistsError(f"{student_dataset} already exists; choose another --student-dataset (or --resume)")
     env_cfg = replace(env_cfg, max_time_s=cfg.max_episode_s)
+    teacher_cfg = TeacherConfig(walking_policy=walking_policy, bar_residual=bar_residual)  # the DAgger labeler
     if not env_cfg.render_depth:
         raise UsageError("the student sees depth: the environment must render it")
 
@@ -431,6 +433,7 @@ def finetune_student(
         "difficulty": difficulty,
         "env": _env_dict(env_cfg),
         "walking_policy": walking_policy,
+        "bar_residual": bar_residual,
         "world_model": str(world_model) if world_model else None,
     }
 
@@ -503,9 +506,7 @@ def finetune_student(
             t0, last = time.perf_counter(), it
             beta = cfg.beta * cfg.beta_decay ** (it - 1)
             items = iteration_items(plan, cfg, it)
-            episodes = rollout(
-                student, norm, items, env_cfg, cfg, walking_policy, beta=beta, explore_std=cfg.explore_std
-            )  # line 3
+            episodes = rollout(student, norm, items, env_cfg, cfg, teacher_cfg, beta=beta, explore_std=cfg.explore_std)  # line 3
             t_roll = time.perf_counter() - t0
             store(buffer, writer, episodes, written)  # line 4
             t1 = time.perf_counter()
@@ -531,7 +532,7 @@ def finetune_student(
             }
             if it % cfg.eval_every == 0 or it == cfg.iterations:
                 t2 = time.perf_counter()
-                res = evaluate_student(student, norm, families, cfg, difficulty, env_cfg, walking_policy)
+                res = evaluate_student(student, norm, families, cfg, difficulty, env_cfg, teacher_cfg)
                 score, loose = mean_success(res), mean_success(res, "success")
                 row.update(eval_clean_success=score, eval_success=loose, eval_s=time.perf_counter() - t2)
                 history.append({"iteration": it, "eval": res, "clean_success": score, "success": loose})

@@ -17,6 +17,7 @@ import numpy as np
 from dwmp_data.sim.env import Observation, yaw_of
 from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, PRIVILEGED, STATE
+from dwmp_data.teachers import bar_residual as br
 from dwmp_data.teachers.exploration import LEVELS, Explorer
 from dwmp_data.teachers.planner import DirectionField, PlannerConfig, _wrap
 from dwmp_data.teachers.walking import CROUCH, DEEP_CROUCH, TUCKED, UPRIGHT, WalkingController
@@ -34,6 +35,16 @@ MODE_POSTURE = {
 }
 
 
+#: The shipped bar residual of each walking policy it was trained on (``teachers/residuals/<name>.onnx``).
+BAR_RESIDUALS = {"fastsac": "bar_v1"}
+
+
+def default_bar_residual(walking_policy: str) -> str | None:
+    """The shipped residual for ``walking_policy``, if one is shipped."""
+    name = BAR_RESIDUALS.get(walking_policy)
+    return name if name and br.residual_path(name).is_file() else None
+
+
 @dataclass(frozen=True)
 class TeacherConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
@@ -42,6 +53,12 @@ class TeacherConfig:
     max_yaw_rate: float = 0.8
     turn_in_place: float = 0.6  # rad: heading errors above this stop translation
     ramp_s: float = 2.0
+    #: A trained bar-crossing residual (``dwmp_data/teachers/residuals/<name>.onnx``), or None for the
+    #: walking policy alone at bars.
+    bar_residual: str | None = None
+    residual: br.BarResidualConfig = field(default_factory=br.BarResidualConfig)
+    #: Per step, how much of the residual's offset stays once the bar is behind (a smooth hand-back).
+    residual_decay: float = 0.9
 
 
 class PrivilegedTeacher:
@@ -49,11 +66,16 @@ class PrivilegedTeacher:
         self.cfg = cfg
         self.levels = exploration_levels
         self.walker = WalkingController(cfg.walking_policy, ramp_s=cfg.ramp_s)
-        self.policy_id = f"teacher/{cfg.walking_policy}"
+        self.policy_id = f"teacher/{cfg.walking_policy}" + (
+            f"+{br.residual_path(cfg.bar_residual).stem}" if cfg.bar_residual else ""
+        )
         self.field: DirectionField | None = None
         self.explorer: Explorer | None = None
         self.last_command = np.zeros(3)
         self.mode = "upright"
+        self.residual = br.ResidualPolicy(cfg.bar_residual) if cfg.bar_residual else None
+        self._soles: br.SoleKinematics | None = None
+        self.prev_residual = np.zeros(br.ACTION.size)
 
     def reset(self, scene: SceneRecord, seed: int) -> None:
         self.walker.reset()
@@ -62,6 +84,7 @@ class PrivilegedTeacher:
         level = LEVELS[int(rng.choice(self.levels))]
         self.explorer = Explorer(level, seed)
         self.mode = "upright"
+        self.prev_residual = np.zeros(br.ACTION.size)
 
     @property
     def exploration(self) -> int:
@@ -91,11 +114,54 @@ class PrivilegedTeacher:
             vx = vy = 0.0  # wait for the posture ramp just before the obstacle
         return np.array([min(max(vx / TRACK_VX, -1.0), 1.0), min(max(vy / TRACK_VY, -1.0), 1.0), wz])
 
-    def act(self, obs: Observation) -> np.ndarray:
+    def soles(self, obs: Observation) -> np.ndarray:
+        """Both soles' capsule ends in the world (:class:`bar_residual.SoleKinematics`)."""
+        if self._soles is None:
+            self._soles = br.SoleKinematics(self.cfg.walking_policy)
+        return self._soles(obs.state, obs.privileged)
+
+    def residual_input(self, obs: Observation, bar, soles: np.ndarray | None = None) -> np.ndarray:
+        """The bar residual's observation (:data:`bar_residual.OBS`) of ``obs`` with respect to ``bar``."""
+        soles = self.soles(obs) if soles is None else soles
+        w = self.walker
+        return br.residual_observation(obs.state, obs.privileged, bar, soles, w.nominal, w.phase, self.prev_residual)
+
+    def _steer(self, obs: Observation, cmd: np.ndarray, residual: np.ndarray | None) -> np.ndarray:
+        """Apply the bar residual near a bar (``residual`` given: that action, as in training)."""
+        if self.residual is None and residual is None:
+            return cmd
+        w = self.walker
+        bar = br.active_bar(obs.scene, PRIVILEGED.get(obs.privileged, "base_pos_w"), self.cfg.residual)
+        if bar is None:
+            w.extra = w.extra * self.cfg.residual_decay
+            w.clock_gain = 1.0
+            self.prev_residual = np.zeros(br.ACTION.size)
+            return cmd
+        a = residual if residual is not None else self.residual(self.residual_input(obs, bar))
+        eff = br.effect(a, self.cfg.residual)
+        self.prev_residual = np.clip(np.asarray(a, float), -self.cfg.residual.clip, self.cfg.residual.clip)
+        w.extra, w.clock_gain = eff.offset, eff.clock_gain
+        out = cmd.copy()
+        out[0] = min(max(out[0] + eff.dvx, -1.0), 1.0)
+        return out
+
+    def prepare(self, obs: Observation, residual: np.ndarray | None = None) -> np.ndarray:
+        """The walking policy's input for this step (run it, then :meth:`finish`); ``residual``
+        overrides the bar residual's own action (PPO training)."""
         assert self.field is not None, "call reset(scene, seed) first"
-        cmd = self.explorer.command(self.command(obs))
+        cmd = self._steer(obs, self.explorer.command(self.command(obs)), residual)
         self.last_command = cmd
-        return self.explorer.action(self.walker.act(obs.state, cmd))
+        return self.walker.prepare(obs.state, cmd)
+
+    def finish(self, raw_action: np.ndarray) -> np.ndarray:
+        """Joint targets from the walking policy's output for the prepared step."""
+        return self.explorer.action(self.walker.finish(raw_action))
+
+    def act(self, obs: Observation, residual: np.ndarray | None = None) -> np.ndarray:
+        """Joint targets; ``residual`` overrides the bar residual's own action (PPO training)."""
+        x = self.prepare(obs, residual)
+        w = self.walker
+        return self.finish(w.session.run(None, {w._input: x[None]})[0][0])
 
     def label(self, obs: Observation) -> np.ndarray:
         """The expert's 29 joint targets for this state, with no exploration: a DAgger label.
@@ -109,7 +175,7 @@ class PrivilegedTeacher:
         assert self.field is not None, "call reset(scene, seed) first"
         assert obs.state.shape == (STATE.size,), f"state must be ({STATE.size},), got {obs.state.shape}"
         self.walker.shadow(obs.state)
-        cmd = self.command(obs)
+        cmd = self._steer(obs, self.command(obs), None)
         self.last_command = cmd
         out = self.walker.act(obs.state, cmd)
         assert out.shape == (ACTION.size,)

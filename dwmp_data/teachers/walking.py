@@ -117,6 +117,8 @@ class WalkingController:
         self.offset = np.zeros(NUM_JOINTS)
         self.lean = 0.0
         self.posture = UPRIGHT
+        self.extra = np.zeros(NUM_JOINTS)  # a residual's consistent offset (bar_residual), on top of the posture's
+        self.clock_gain = 1.0  # a residual's change of the clock's rate
 
     def set_posture(self, posture: Posture) -> None:
         """Switch posture; the offsets move linearly to the new pose over ``ramp_s``."""
@@ -146,7 +148,9 @@ class WalkingController:
         else:
             if self.standing:
                 self.phase = np.array([0.0, math.pi])
-            self.phase = np.mod(self.phase + 2 * math.pi * GAIT_HZ / CONTROL_HZ + math.pi, 2 * math.pi) - math.pi
+            self.phase = (
+                np.mod(self.phase + 2 * math.pi * GAIT_HZ * self.clock_gain / CONTROL_HZ + math.pi, 2 * math.pi) - math.pi
+            )
         self.standing = not moving
 
     def shadow(self, state: np.ndarray) -> None:
@@ -169,11 +173,16 @@ class WalkingController:
         state = np.asarray(state)
         assert state.shape == (STATE.size,), f"state must be ({STATE.size},), got {state.shape}"
         executed = STATE.get(state, "prev_action").astype(float)
-        self.raw_action = ((executed - DEFAULT_JOINT_POS - self.offset) / ACTION_SCALE).astype(np.float32)
+        self.raw_action = ((executed - self.nominal) / ACTION_SCALE).astype(np.float32)
         clock = STATE.get(state, "gait_clock").astype(float)  # sin_left, sin_right, cos_left, cos_right
         self.phase = np.arctan2(clock[0:2], clock[2:4])
         gap = np.mod(self.phase[0] - self.phase[1] + math.pi, 2 * math.pi) - math.pi
         self.standing = bool(abs(gap) < STAND_GAP)
+
+    @property
+    def nominal(self) -> np.ndarray:
+        """The pose the policy is told is its default: posture and residual offsets included."""
+        return DEFAULT_JOINT_POS + self.offset + self.extra
 
     def observation(self, state: np.ndarray, command: np.ndarray) -> np.ndarray:
         """The policy's 100-float input from dwmp's state vector and a (vx, vy, wz) command."""
@@ -184,18 +193,44 @@ class WalkingController:
             command_ang_vel=command[2:3],
             command_lin_vel=command[0:2],
             cos_phase=np.cos(self.phase),
-            dof_pos=STATE.get(state, "joint_pos") - (DEFAULT_JOINT_POS + self.offset),
+            dof_pos=STATE.get(state, "joint_pos") - self.nominal,
             dof_vel=STATE.get(state, "joint_vel") * 0.05,
             projected_gravity=gravity,
             sin_phase=np.sin(self.phase),
         )
 
-    def act(self, state: np.ndarray, command) -> np.ndarray:
-        """Advance the clock and the posture ramp, run the policy, return absolute joint targets."""
+    def prepare(self, state: np.ndarray, command) -> np.ndarray:
+        """Advance the clock and the posture ramp; the policy's input for this step."""
         command = np.asarray(command, dtype=float)
         assert command.shape == (3,), f"command must be (vx, vy, wz), got {command.shape}"
         self._advance_clock(command)
         self._ramp()
-        obs = self.observation(state, command)
-        self.raw_action = self.session.run(None, {self._input: obs[None]})[0][0]
-        return DEFAULT_JOINT_POS + self.offset + ACTION_SCALE * self.raw_action.astype(float)
+        return self.observation(state, command)
+
+    def finish(self, raw_action: np.ndarray) -> np.ndarray:
+        """Absolute joint targets from the policy's raw output for the prepared step."""
+        self.raw_action = np.asarray(raw_action, dtype=np.float32)
+        return self.nominal + ACTION_SCALE * self.raw_action.astype(float)
+
+    def act(self, state: np.ndarray, command) -> np.ndarray:
+        """Advance the clock and the posture ramp, run the policy, return absolute joint targets."""
+        obs = self.prepare(state, command)
+        return self.finish(self.session.run(None, {self._input: obs[None]})[0][0])
+
+
+def batched_session(policy: str = "fastsac"):
+    """The walking policy with a free batch axis, for many controllers at once (PPO training).
+
+    The shipped ONNX fixes the batch at 1; its graph is a per-row MLP, so the axis is renamed in
+    memory and rows come out bit-identical to single calls (a test), at ~1/7 of the cost per row.
+    """
+    import onnx
+    import onnxruntime as ort
+
+    model = onnx.load(str(assets.policy_path(policy)))
+    for t in (*model.graph.input, *model.graph.output):
+        t.type.tensor_type.shape.dim[0].dim_param = "batch"
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    return ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])

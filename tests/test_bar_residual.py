@@ -1,0 +1,184 @@
+"""The bar residual (issue 12): its wiring into the walking controller, its privileged inputs, and
+its PPO training command, on the real MuJoCo world."""
+
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from test_cli import dwmp
+
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.sim.scenes import make_scene
+from dwmp_data.spec import PRIVILEGED
+from dwmp_data.teachers import bar_residual as br
+from dwmp_data.teachers.bar_training import BarTrainConfig, training_scene
+from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
+from dwmp_data.teachers.walking import batched_session
+
+
+def _start(split: str, seed: int):
+    """A fresh teacher and env at the start of bar scene ``seed`` of ``split``."""
+    teacher, env, scene = (
+        PrivilegedTeacher(TeacherConfig()),
+        G1ObstacleEnv(EnvConfig(render_depth=False)),
+        make_scene("bar", split, seed),
+    )
+    obs = env.reset(scene, 0)
+    teacher.reset(scene, 0)
+    return teacher, env, scene, obs
+
+
+def _walk(teacher, env, scene, steps, residual=None, seed=0):
+    obs = env.reset(scene, seed)
+    teacher.reset(scene, seed)
+    out = []
+    for _ in range(steps):
+        q = teacher.act(obs, residual=None if residual is None else residual(obs))
+        out.append(q)
+        obs, *_ = env.step(q, teacher.gait_phase)
+    return np.array(out), obs
+
+
+def test_batched_walking_policy_rows_equal_single_calls(g1_assets):
+    teacher, env, _, obs = _start("seen", 3)
+    xs = []
+    for _ in range(40):
+        x = teacher.prepare(obs)
+        xs.append(x)
+        w = teacher.walker
+        q = teacher.finish(w.session.run(None, {w._input: x[None]})[0][0])
+        obs, *_ = env.step(q, teacher.gait_phase)
+    xs = np.stack(xs).astype(np.float32)
+    single = np.concatenate([teacher.walker.session.run(None, {"actor_obs": x[None]})[0] for x in xs])
+    np.testing.assert_array_equal(batched_session("fastsac").run(None, {"actor_obs": xs})[0], single)
+
+
+def test_a_zero_residual_changes_nothing(g1_assets):
+    """The residual's path (offsets, command, clock) with a zero action is the walking policy alone, bit for bit."""
+    env = G1ObstacleEnv(EnvConfig(render_depth=False))
+    scene = make_scene("bar", "seen", 5)
+    plain, _ = _walk(PrivilegedTeacher(TeacherConfig()), env, scene, 150)
+    zero, _ = _walk(PrivilegedTeacher(TeacherConfig()), env, scene, 150, residual=lambda o: np.zeros(br.ACTION.size))
+    np.testing.assert_array_equal(plain, zero)
+
+
+def test_a_residual_offset_enters_observation_and_targets_alike(g1_assets):
+    teacher, env, scene, obs = _start("seen", 5)
+    # Walk to the bar's zone, then act with a fixed residual.
+    a = np.zeros(br.ACTION.size)
+    a[br.ACTION.slices["joint_offset"]] = np.linspace(-1, 1, 8)
+    a[br.ACTION.slices["clock"]] = 1.0
+    for _ in range(400):
+        bar = br.active_bar(scene, PRIVILEGED.get(obs.privileged, "base_pos_w"), teacher.cfg.residual)
+        if bar is not None:
+            break
+        obs, *_ = env.step(teacher.act(obs), teacher.gait_phase)
+    assert bar is not None, "the teacher never reached the bar's zone"
+    phase = teacher.walker.phase.copy()
+    x = teacher.prepare(obs, residual=a)
+    eff = br.effect(a, teacher.cfg.residual)
+    nominal = teacher.walker.nominal
+    np.testing.assert_allclose(teacher.walker.extra, eff.offset)
+    assert np.count_nonzero(eff.offset) == 8 and abs(eff.offset).max() == pytest.approx(teacher.cfg.residual.joint_scale)
+    from dwmp_data.teachers.walking import LOCO_OBS
+
+    np.testing.assert_allclose(LOCO_OBS.get(x, "dof_pos"), (obs.state[:29] - nominal).astype(np.float32), atol=1e-6)
+    raw = np.linspace(-0.5, 0.5, 29).astype(np.float32)
+    np.testing.assert_allclose(teacher.finish(raw), nominal + 0.25 * raw.astype(float))
+    step = (teacher.walker.phase - phase + math.pi) % (2 * math.pi) - math.pi
+    np.testing.assert_allclose(step, 2 * math.pi * (1 + teacher.cfg.residual.clock_scale) / 50)
+
+
+def test_sole_kinematics_are_the_simulators_own(g1_assets):
+    teacher = PrivilegedTeacher(TeacherConfig())
+    env = G1ObstacleEnv(EnvConfig(render_depth=False))
+    scene = make_scene("bar", "unseen", 2)
+    _, obs = _walk(teacher, env, scene, 60)
+    soles = teacher.soles(obs)
+    mujoco.mj_kinematics(env.m, env.d)  # after mj_step the geom poses are a substep behind qpos
+    for k, name in enumerate(br.SOLE_GEOMS):
+        g = mujoco.mj_name2id(env.m, mujoco.mjtObj.mjOBJ_GEOM, name)
+        axis = env.d.geom_xmat[g].reshape(3, 3)[:, 2] * env.m.geom_size[g][1]
+        fwd = env.d.xmat[env.m.geom_bodyid[g]].reshape(3, 3)[:, 0]
+        ends = sorted([env.d.geom_xpos[g] - axis, env.d.geom_xpos[g] + axis], key=lambda p: p @ fwd)
+        np.testing.assert_allclose(soles[k], np.array(ends), atol=1e-5)  # the state is float32
+        assert (soles[k, 1] - soles[k, 0]) @ fwd > 0.15  # rear end first
+
+
+def test_sole_clearance_is_the_distance_to_the_bar_surface():
+    bar = make_scene("bar", "seen", 0).components[0]
+    r, cz = bar.params["radius"], bar.params["axis_z"]
+    n, t = bar.normal, bar.tangent
+    c = np.asarray(bar.center)
+
+    def sole(s0, s1, z, lat=0.3):
+        return np.array([[*(c + n * s0 + t * lat), z], [*(c + n * s1 + t * lat), z]])
+
+    above = np.stack([sole(-0.1, 0.1, cz + r + 0.05), sole(0.3, 0.5, 0.02)])
+    np.testing.assert_allclose(
+        br.sole_clearance(above, bar), [0.05 - br.SOLE_RADIUS, math.hypot(0.3, 0.02 - cz) - r - br.SOLE_RADIUS]
+    )
+    inside = np.stack([sole(-0.05, 0.05, cz), sole(-0.5, -0.3, 0.0)])
+    assert br.sole_clearance(inside, bar)[0] < 0 < br.sole_clearance(inside, bar)[1]
+
+
+def test_training_scenes_keep_the_family_bands_and_lower_the_bar_below_level_zero():
+    rng = np.random.default_rng(0)
+    cfg = BarTrainConfig()
+    for level in (-0.4, 0.0, 0.5, 1.0):
+        for _ in range(20):
+            sc = training_scene(rng, level, cfg)
+            bar = sc.components[0]
+            s = float(np.asarray(bar.center) @ bar.normal)
+            assert cfg.start_min - 1e-9 <= s <= cfg.start_max + 1e-9
+            top = br.bar_top(bar)
+            want = 0.08 + 0.1 * max(level, 0.0) + 0.1 * min(level, 0.0)
+            assert top == pytest.approx(want)
+            assert 0.05 <= bar.params["radius"] <= 0.09
+            assert abs(bar.yaw) <= math.radians(20) + 1e-9
+
+
+def test_the_teacher_without_a_residual_file_says_how_to_get_one(g1_assets):
+    from dwmp_data.errors import MissingError
+
+    with pytest.raises(MissingError, match="train-bar-teacher"):
+        PrivilegedTeacher(TeacherConfig(bar_residual="no_such_residual"))
+
+
+@pytest.mark.parametrize("workers", [2])
+def test_train_bar_teacher_writes_checkpoints_and_resumes(tmp_path, g1_assets, workers):
+    out = tmp_path / "bar"
+    args = (
+        "train-bar-teacher",
+        "--envs",
+        "4",
+        "--workers",
+        str(workers),
+        "--steps-per-env",
+        "8",
+        "--save-every",
+        "1",
+        "--out",
+        str(out),
+    )
+    r = dwmp(*args, "--iterations", "2")
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [row["iteration"] for row in rows] == [0, 1]
+    assert rows[-1]["env_steps"] == 2 * 4 * 8
+    for f in ("last.pt", "model_1.pt", "model_2.pt", "residual.onnx", "config.json"):
+        assert (out / f).is_file(), f
+    assert not list(out.glob("*.data")), "the ONNX file must be self-contained"
+    policy = br.ResidualPolicy(str(out / "residual.onnx"))
+    assert policy(np.zeros(br.ACTION.size * 0 + br.OBS.size)).shape == (br.ACTION.size,)
+
+    again = dwmp(*args, "--iterations", "2")
+    assert again.returncode == 2 and "--resume" in again.stderr
+    changed = dwmp(*args, "--iterations", "3", "--resume", "--w-crossed", "5")
+    assert changed.returncode == 2 and "reward" in changed.stderr
+    resumed = dwmp(*args, "--iterations", "3", "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [row["iteration"] for row in rows] == [0, 1, 2]
