@@ -4,7 +4,7 @@ The teacher crosses a fixed set of scenes with depth at 10 Hz; the joint targets
 are then replayed through ``mj_step`` alone on the same scenes (same states, same contacts), so
 the ratio isolates what the teacher, the observation and the depth camera add to the physics.
 
-    python benchmarks/sim_speed.py [--episodes-per-family 2]
+    python benchmarks/sim_speed.py [--episodes-per-family 2] [--policy teacher+none]
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import _record
 import mujoco
 import numpy as np
 
+from cli.policies import make_policy
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import FAMILIES, make_scene
 from dwmp_data.spec import CONTROL_HZ, DECIMATION
-from dwmp_data.teachers.teacher import PrivilegedTeacher
 
 #: Issue 2's target for the full loop on one core (x real time).
 TARGET_RT = 35.0
@@ -29,12 +29,13 @@ TARGET_RT = 35.0
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes-per-family", type=int, default=2)
+    ap.add_argument("--policy", default="teacher", help="teacher spec (teacher+none: without the bar residual)")
     _record.add_results_arg(ap, "sim_speed")
     args = ap.parse_args()
     clock = _record.start()
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     scenes = [make_scene(f, "seen", s) for f in FAMILIES for s in range(args.episodes_per_family)]
-    teacher = PrivilegedTeacher()
+    teacher = make_policy(args.policy)
     env = G1ObstacleEnv(EnvConfig())  # default: depth 64x64 at 10 Hz with noise
 
     full_s, steps, logs = 0.0, 0, []
@@ -84,6 +85,7 @@ def main() -> None:
             "full_us_per_step": full_s / steps * 1e6,
             "ratio_full_physics": phys_s / full_s,
             "target_full_rt": TARGET_RT,
+            "policy_id": teacher.policy_id,
         },
         clock,
     )

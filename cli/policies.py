@@ -60,6 +60,8 @@ def _student(run: str, which: str) -> Policy:
 
 def policy_factory(spec: str, exploration: str = "0") -> Callable[[], Policy]:
     kind, _, arg = spec.partition(":")
+    if kind.startswith("teacher+"):
+        kind = "teacher"
     if kind not in POLICY_KINDS:
         raise UsageError(
             f"unknown policy {spec!r}; expected one of {', '.join(POLICY_KINDS)} (e.g. 'teacher', 'teacher:ppo', 'student:runs/student_dwmp')"

@@ -3,6 +3,10 @@ its PPO training command, on the real MuJoCo world."""
 
 import json
 import math
+import signal
+import subprocess
+import sys
+import time
 
 import mujoco
 import numpy as np
@@ -147,38 +151,31 @@ def test_the_teacher_without_a_residual_file_says_how_to_get_one(g1_assets):
         PrivilegedTeacher(TeacherConfig(bar_residual="no_such_residual"))
 
 
-@pytest.mark.parametrize("workers", [2])
-def test_train_bar_teacher_writes_checkpoints_and_resumes(tmp_path, g1_assets, workers):
+def test_train_bar_teacher_survives_a_kill_and_resumes(tmp_path, g1_assets):
     out = tmp_path / "bar"
-    args = (
-        "train-bar-teacher",
-        "--envs",
-        "4",
-        "--workers",
-        str(workers),
-        "--steps-per-env",
-        "8",
-        "--save-every",
-        "1",
-        "--out",
-        str(out),
+    args = ("train-bar-teacher", "--envs", "4", "--workers", "2", "--steps-per-env", "8", "--save-every", "1", "--out", str(out))
+    run = subprocess.Popen(
+        [sys.executable, "-m", "cli.main", *args, "--iterations", "200"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
-    r = dwmp(*args, "--iterations", "2")
-    assert r.returncode == 0, r.stderr
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [row["iteration"] for row in rows] == [0, 1]
-    assert rows[-1]["env_steps"] == 2 * 4 * 8
-    for f in ("last.pt", "model_1.pt", "model_2.pt", "residual.onnx", "config.json"):
+    deadline = time.monotonic() + 300
+    while not (out / "model_2.pt").exists() and run.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    run.send_signal(signal.SIGKILL)
+    run.wait()
+    assert (out / "model_2.pt").exists(), run.stderr.read().decode()
+    for f in ("last.pt", "residual.onnx", "residual_00002.onnx", "config.json"):
         assert (out / f).is_file(), f
     assert not list(out.glob("*.data")), "the ONNX file must be self-contained"
-    policy = br.ResidualPolicy(str(out / "residual.onnx"))
-    assert policy(np.zeros(br.ACTION.size * 0 + br.OBS.size)).shape == (br.ACTION.size,)
+    policy = br.ResidualPolicy(str(out / "residual_00002.onnx"))
+    assert policy(np.zeros(br.OBS.size)).shape == (br.ACTION.size,)
 
-    again = dwmp(*args, "--iterations", "2")
+    again = dwmp(*args, "--iterations", "6")
     assert again.returncode == 2 and "--resume" in again.stderr
-    changed = dwmp(*args, "--iterations", "3", "--resume", "--w-crossed", "5")
+    changed = dwmp(*args, "--iterations", "6", "--resume", "--w-crossed", "5")
     assert changed.returncode == 2 and "reward" in changed.stderr
-    resumed = dwmp(*args, "--iterations", "3", "--resume")
+    resumed = dwmp(*args, "--iterations", "6", "--resume")
     assert resumed.returncode == 0, resumed.stderr
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [row["iteration"] for row in rows] == [0, 1, 2]
+    assert [row["iteration"] for row in rows] == list(range(6))  # the killed run's unsaved rows are redone once
+    assert rows[-1]["env_steps"] == 6 * 4 * 8
+    assert (out / "model_6.pt").is_file() and (out / "residual_00006.onnx").is_file()

@@ -1,10 +1,10 @@
 """Training the bar residual with PPO (rsl-rl-lib), in the project's own MuJoCo world (issue 12).
 
 The environment is the teacher's own loop: :class:`~dwmp_data.sim.env.G1ObstacleEnv` on a one-bar
-scene, ending at the first obstacle contact (the paper's Phase 1), the privileged teacher walking
-with the residual's action applied near the bar (:meth:`PrivilegedTeacher.act` with ``residual=``).
-An episode succeeds when the pelvis is ``after`` past the bar's axis with both soles beyond it and
-nothing touched. Bars are drawn over both splits' bands (radius, yaw, lateral offset) at a
+scene, the privileged teacher walking with the residual's action applied near the bar
+(:meth:`PrivilegedTeacher.act` with ``residual=``). An episode ends when the pelvis is ``after``
+past the bar's axis with both soles beyond it (``crossed``, or ``touched`` if anything touched the
+bar on the way), at a fall, or at a stall. Bars are drawn over both splits' bands (radius, yaw, lateral offset) at a
 difficulty that grows as the residual succeeds (a curriculum), from 0.9-2.6 m ahead: a standing
 start close to the bar and an arrival at walking speed both occur.
 
@@ -37,7 +37,12 @@ DT = 1.0 / CONTROL_HZ
 
 @dataclass(frozen=True)
 class BarRewardConfig:
-    """Per-second weights (times the control step), and terminal rewards."""
+    """Per-second weights (times the control step), per-step contact and terminal rewards.
+
+    Contacts do not end a training episode: with the paper's Phase-1 reset on contact, stopping
+    before the bar (a penalty later, discounted) paid better than trying; here every step in contact
+    costs, crossing cleanly pays most, crossing after a touch pays less, and a stall ends the episode.
+    """
 
     progress: float = setting(2.0, "x forward speed along the bar's normal (clipped to [-0.5, 1] m/s), per second.", min=0)
     alive: float = setting(0.0, "per second upright (0: standing before the bar must not pay).", min=0)
@@ -47,7 +52,8 @@ class BarRewardConfig:
     action_rate: float = setting(0.5, "penalty x mean squared change of the residual action, per second.", min=0)
     tilt: float = setting(2.0, "penalty x |gravity_xy|^2 in the pelvis frame, per second.", min=0)
     crossed: float = setting(20.0, "terminal reward: over the bar with nothing touched.", min=0)
-    contact: float = setting(10.0, "terminal penalty: an obstacle touched (the episode ends, as in the paper's Phase 1).", min=0)
+    crossed_touched: float = setting(5.0, "terminal reward: over the bar, having touched it.", min=0)
+    contact: float = setting(0.5, "penalty per control step with an obstacle contact (training goes on through it: a terminal penalty taught stopping before the bar).", min=0)
     fall: float = setting(10.0, "terminal penalty: a fall.", min=0)
     stall: float = setting(
         10.0, "terminal penalty: less than stall-m of progress in stall-s (stopping before the bar is no way out).", min=0
@@ -108,7 +114,7 @@ class _Slot:
 
     def __init__(self, cfg: BarTrainConfig, seed: int):
         self.cfg = cfg
-        self.env = G1ObstacleEnv(EnvConfig(render_depth=False, contact_terminates=True, walking_policy=cfg.walking_policy), seed)
+        self.env = G1ObstacleEnv(EnvConfig(render_depth=False, contact_terminates=False, walking_policy=cfg.walking_policy), seed)
         self.teacher = PrivilegedTeacher(
             TeacherConfig(walking_policy=cfg.walking_policy, bar_residual=None, residual=cfg.residual)
         )
@@ -131,6 +137,7 @@ class _Slot:
         self.prev = np.zeros(br.ACTION.size)
         self.difficulty = d
         self.history = [self.s]
+        self.touched = False
         return self._input()
 
     def _input(self) -> np.ndarray:
@@ -161,22 +168,23 @@ class _Slot:
             - w.action * float(np.mean(a**2))
             - w.action_rate * float(np.mean((a - self.prev) ** 2))
             - w.tilt * float(g[0] ** 2 + g[1] ** 2)
-        ) * DT
+        ) * DT - w.contact * float(info.contact)
+        self.touched |= info.contact
         self.prev = a
         self.history.append(s)
         window = int(round(w.stall_s * CONTROL_HZ))
         stalled = len(self.history) > window and s - self.history[-1 - window] < w.stall_m
         over = s > c.residual.after and bool(np.all(br.sole_along(self.soles, self.bar)[:, 0] > self.bar.params["radius"] + 0.02))
         outcome = None
-        if info.outcome in ("fall", "contact"):
-            outcome = info.outcome
-            r -= w.fall if outcome == "fall" else w.contact
+        if info.outcome == "fall":
+            outcome = "fall"
+            r -= w.fall
         elif stalled:
             outcome = "stall"
             r -= w.stall
         elif over:
-            outcome = "crossed"
-            r += w.crossed
+            outcome = "touched" if self.touched else "crossed"
+            r += w.crossed_touched if self.touched else w.crossed
         elif terminated or self.steps >= self.max_steps:
             outcome = "timeout"
         done = outcome is not None
@@ -284,7 +292,7 @@ class BarVecEnv:
 
     def rates(self) -> dict[str, float]:
         n = max(len(self.recent), 1)
-        return {k: sum(o == k for o, _ in self.recent) / n for k in ("crossed", "contact", "fall", "stall", "timeout")}
+        return {k: sum(o == k for o, _ in self.recent) / n for k in ("crossed", "touched", "fall", "stall", "timeout")}
 
     def close(self) -> None:
         for c in self._conns:
@@ -358,12 +366,12 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None) -
     torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)
     last = out / "last.pt"
-    state = json.loads((out / "state.json").read_text()) if resume and (out / "state.json").exists() else {}
-    env = BarVecEnv(cfg, state.get("d_max"))
+    env = BarVecEnv(cfg)
     try:
         runner = OnPolicyRunner(env, runner_config(cfg), log_dir=None, device="cpu")
         if resume and last.exists():
-            runner.load(str(last))
+            infos = runner.load(str(last)) or {}
+            env.d_max = infos.get("d_max", env.d_max)  # the curriculum goes on where it was
         else:  # a residual starts as no change: the walking policy alone, exploring around it
             import torch
 
@@ -373,7 +381,11 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None) -
                 head.bias.zero_()
         start = 0 if runner.current_learning_iteration is None else runner.current_learning_iteration + 1
         (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
-        metrics = (out / "metrics.jsonl").open("a")
+        log = out / "metrics.jsonl"
+        if log.exists():  # rows past the checkpoint are redone: drop them
+            kept = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln)["iteration"] < start]
+            log.write_text("".join(ln + "\n" for ln in kept))
+        metrics = log.open("a")
         t0 = [time.perf_counter()]
 
         def after_iteration(r, it, loss, stats):
@@ -397,13 +409,14 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None) -
                 progress(row)
 
         def save(r, it):
-            tmp = out / "last.pt.tmp"
-            r.save(str(tmp))
-            tmp.replace(last)
-            (out / "state.json").write_text(json.dumps({"d_max": env.d_max, "iteration": it}))
-            r.save(str(out / f"model_{it + 1}.pt"))
+            # The actors first, then last.pt (the commit point: a kill before it leaves the previous
+            # one), then its numbered copy: a model_N.pt always has its residual_N.onnx.
             export_onnx(r, out / "residual.onnx")
             shutil.copyfile(out / "residual.onnx", out / f"residual_{it + 1:05d}.onnx")  # a teacher in training
+            tmp = out / "last.pt.tmp"
+            r.save(str(tmp), infos={"d_max": env.d_max})
+            tmp.replace(last)
+            shutil.copyfile(last, out / f"model_{it + 1}.pt")
 
         runner.iteration_callbacks.append(after_iteration)
         runner.learn(cfg.iterations - start if resume else cfg.iterations)

@@ -1,0 +1,49 @@
+"""Training curves of ``dwmp train-bar-teacher`` as one PNG: how the last episodes ended (clean
+crossing, crossing after a touch, fall, stall) and the curriculum level, against env steps.
+
+    python benchmarks/bar_teacher_curves.py --run runs/bar_teacher --out benchmarks/bar_teacher_curves.png
+    python benchmarks/bar_teacher_curves.py --run benchmarks/results/bar_teacher_metrics.jsonl ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+OUTCOMES = (("crossed", "crossed cleanly"), ("touched", "crossed, bar touched"), ("fall", "fell"), ("stall", "stalled"))
+
+
+def read(run: Path) -> list[dict]:
+    f = run if run.suffix == ".jsonl" else run / "metrics.jsonl"
+    return [json.loads(ln) for ln in f.read_text().splitlines() if ln]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", type=Path, required=True, help="run directory or its metrics.jsonl")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/bar_teacher_curves.png"))
+    args = ap.parse_args()
+    rows = read(args.run)
+    steps = [r["env_steps"] / 1e6 for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2))
+    for key, label in OUTCOMES:
+        if key in rows[0]:
+            a.plot(steps, [r[key] for r in rows], label=label)
+    a.set(xlabel="env steps (millions)", ylabel="share of the last episodes", ylim=(0, 1), title="how training episodes ended")
+    a.legend(loc="upper right")
+    b.plot(steps, [r["d_max"] for r in rows], color="k")
+    b.set(xlabel="env steps (millions)", ylabel="curriculum level", title="curriculum (<0: lowered bar; 0: default; 1: 0.18 m)")
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    print(f"wrote {args.out} ({len(rows)} iterations, {steps[-1]:.2f} M env steps)")
+
+
+if __name__ == "__main__":
+    main()
