@@ -53,7 +53,11 @@ class BarRewardConfig:
     tilt: float = setting(2.0, "penalty x |gravity_xy|^2 in the pelvis frame, per second.", min=0)
     crossed: float = setting(20.0, "terminal reward: over the bar with nothing touched.", min=0)
     crossed_touched: float = setting(5.0, "terminal reward: over the bar, having touched it.", min=0)
-    contact: float = setting(0.5, "penalty per control step with an obstacle contact (training goes on through it: a terminal penalty taught stopping before the bar).", min=0)
+    contact: float = setting(
+        0.5,
+        "penalty per control step with an obstacle contact (training goes on through it: a terminal penalty taught stopping before the bar).",
+        min=0,
+    )
     fall: float = setting(10.0, "terminal penalty: a fall.", min=0)
     stall: float = setting(
         10.0, "terminal penalty: less than stall-m of progress in stall-s (stopping before the bar is no way out).", min=0
