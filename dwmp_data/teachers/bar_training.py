@@ -2,8 +2,8 @@
 
 The environment is the teacher's own loop: :class:`~dwmp_data.sim.env.G1ObstacleEnv` on a one-bar
 scene, the privileged teacher walking with the residual's action applied near the bar
-(:meth:`PrivilegedTeacher.act` with ``residual=``). An episode ends when the pelvis is ``after``
-past the bar's axis with both soles beyond it (``crossed``, or ``touched`` if anything touched the
+(:meth:`PrivilegedTeacher.act` with ``residual=``). An episode ends when the pelvis is ``settle``
+past the residual's hand-back (``after`` past the bar's axis) with both soles beyond the bar (``crossed``, or ``touched`` if anything touched the
 bar on the way), at a fall, or at a stall. Bars are drawn over both splits' bands (radius, yaw, lateral offset) at a
 difficulty that grows as the residual succeeds (a curriculum), from 0.9-2.6 m ahead: a standing
 start close to the bar and an arrival at walking speed both occur.
@@ -76,6 +76,11 @@ class BarTrainConfig:
     max_episode_s: float = setting(12.0, "s: an episode that has not crossed by then is cut (a time-out, bootstrapped).", min=1)
     start_min: float = setting(0.9, "m: nearest start to the bar's axis.", min=0.3)
     start_max: float = setting(2.6, "m: farthest start to the bar's axis (arrivals at walking speed).", min=0.3)
+    settle: float = setting(
+        0.8,
+        "m the robot must walk on, upright, past the residual's hand-back before a crossing counts (the hand-back is trained).",
+        min=0.0,
+    )
     #: Curriculum over a level L: bars drawn at levels U(L - spread, L) (a level 0 with p_easy once
     #: L > 0); a level d >= 0 is the scene difficulty d, a level d < 0 the easiest bar lowered by
     #: -d * 0.1 m (a speed bump). L grows by d_step when the last ``window`` episodes near L
@@ -106,7 +111,8 @@ def training_scene(rng: np.random.Generator, level: float, cfg: BarTrainConfig) 
     heading = bar.normal
     shift = float(rng.uniform(cfg.start_min, cfg.start_max)) - float(np.asarray(bar.center) @ heading)
     center = np.asarray(bar.center) + heading * shift
-    target = np.asarray(base.target[:2]) + heading * shift
+    # The target well past the bar, so that reaching it never ends an episode before it counts.
+    target = center + heading * (cfg.residual.after + cfg.settle + 1.5) + bar.tangent * float(rng.uniform(-0.3, 0.3))
     params = dict(bar.params)
     params["axis_z"] += 0.1 * min(level, 0.0)
     moved = Component(bar.kind, (float(center[0]), float(center[1])), bar.yaw, params)
@@ -178,7 +184,9 @@ class _Slot:
         self.history.append(s)
         window = int(round(w.stall_s * CONTROL_HZ))
         stalled = len(self.history) > window and s - self.history[-1 - window] < w.stall_m
-        over = s > c.residual.after and bool(np.all(br.sole_along(self.soles, self.bar)[:, 0] > self.bar.params["radius"] + 0.02))
+        over = s > c.residual.after + c.settle and bool(
+            np.all(br.sole_along(self.soles, self.bar)[:, 0] > self.bar.params["radius"] + 0.02)
+        )
         outcome = None
         if info.outcome == "fall":
             outcome = "fall"
