@@ -118,8 +118,10 @@ def _teacher_eval(r: dict, args: dict) -> list[str]:
     out = table([*head, "who touched what (episodes)"], rows)
     low = min(x["clean_success"] for x in default)
     lowest = ", ".join(f"{x['family']} {x['split']}" for x in default if x["clean_success"] == low)
+    who = [f"Teacher: `{r['policy_id']}`."] if r.get("policy_id") else []
     return out + [
         "",
+        *who,
         f"Target ≥ {r['target_success']:g} clean success on every family at the default difficulty, seen and unseen: "
         f"**{verdict(low, r['target_success'])}** (lowest: {low:.2f}, {lowest}).",
     ]

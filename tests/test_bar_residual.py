@@ -179,3 +179,33 @@ def test_train_bar_teacher_survives_a_kill_and_resumes(tmp_path, g1_assets):
     assert [row["iteration"] for row in rows] == list(range(6))  # the killed run's unsaved rows are redone once
     assert rows[-1]["env_steps"] == 6 * 4 * 8
     assert (out / "model_6.pt").is_file() and (out / "residual_00006.onnx").is_file()
+
+
+def test_the_residual_acts_only_in_the_bar_zone(g1_assets, tmp_path):
+    """Until the pelvis enters a bar's zone the residual teacher is the walking policy alone, bit for
+    bit; inside it, the residual's action changes the targets."""
+    cfg = TeacherConfig()
+    shipped = sorted(br.RESIDUAL_DIR.glob("*.onnx"))
+    assert shipped, "no residual in dwmp_data/teachers/residuals"
+    env = G1ObstacleEnv(EnvConfig(render_depth=False))
+    for family, split, seed in (("bar", "seen", 1), ("mbar", "unseen", 2)):
+        scene = make_scene(family, split, seed)
+        plain = PrivilegedTeacher(cfg)
+        resid = PrivilegedTeacher(TeacherConfig(bar_residual=shipped[0].stem))
+        obs = env.reset(scene, 0)
+        plain.reset(scene, 0)
+        resid.reset(scene, 0)
+        inside = 0
+        for _ in range(1500):
+            zone = br.active_bar(scene, PRIVILEGED.get(obs.privileged, "base_pos_w"), cfg.residual) is not None
+            q, q0 = resid.act(obs), plain.act(obs)
+            if not zone and not inside:
+                np.testing.assert_array_equal(q, q0)
+            if zone:
+                inside += 1
+                if inside == 5:
+                    assert np.abs(q - q0).max() > 1e-3, "the residual did nothing in the bar's zone"
+            obs, _, term, trunc, _ = env.step(q, resid.gait_phase)
+            if term or trunc or inside > 5:
+                break
+        assert inside > 5, f"{family} {split} {seed}: never reached the bar's zone"

@@ -29,6 +29,8 @@ def test_help_lists_every_command():
         (("eval", "--split", "train"), "unknown split"),
         (("eval", "--policy", "oracle"), "unknown policy"),
         (("eval", "--policy", "teacher:sac"), "unknown walking policy"),
+        (("eval", "--policy", "teacher+nosuch"), "no bar residual"),
+        (("eval", "--policy", "teacher+"), "name the bar residual"),
         (("eval", "--exploration", "9"), "exploration levels"),
         (("scene", "stairs"), "unknown scene family"),
     ],

@@ -2,9 +2,10 @@
 
 The environment is the teacher's own loop: :class:`~dwmp_data.sim.env.G1ObstacleEnv` on a one-bar
 scene, the privileged teacher walking with the residual's action applied near the bar
-(:meth:`PrivilegedTeacher.act` with ``residual=``). An episode ends when the pelvis is ``settle``
-past the residual's hand-back (``after`` past the bar's axis) with both soles beyond the bar (``crossed``, or ``touched`` if anything touched the
-bar on the way), at a fall, or at a stall. Bars are drawn over both splits' bands (radius, yaw, lateral offset) at a
+(:meth:`PrivilegedTeacher.act` with ``residual=``). An episode ends where the family's episodes
+do, at the target 1.0-1.8 m past the bar (``crossed``, or ``touched`` if anything touched the bar
+on the way; the residual's hand-back and the stop at the target are part of it: ending at the bar
+taught a run at it that fell after the hand-back), at a fall, or at a stall. Bars are drawn over both splits' bands (radius, yaw, lateral offset) at a
 difficulty that grows as the residual succeeds (a curriculum), from 0.9-2.6 m ahead: a standing
 start close to the bar and an arrival at walking speed both occur.
 
@@ -76,25 +77,20 @@ class BarTrainConfig:
     max_episode_s: float = setting(12.0, "s: an episode that has not crossed by then is cut (a time-out, bootstrapped).", min=1)
     start_min: float = setting(0.9, "m: nearest start to the bar's axis.", min=0.3)
     start_max: float = setting(2.6, "m: farthest start to the bar's axis (arrivals at walking speed).", min=0.3)
-    settle: float = setting(
-        0.8,
-        "m the robot must walk on, upright, past the residual's hand-back before a crossing counts (the hand-back is trained).",
-        min=0.0,
-    )
     #: Curriculum over a level L: bars drawn at levels U(L - spread, L) (a level 0 with p_easy once
     #: L > 0); a level d >= 0 is the scene difficulty d, a level d < 0 the easiest bar lowered by
     #: -d * 0.1 m (a speed bump). L grows by d_step when the last ``window`` episodes near L
     #: crossed at a rate >= promote.
-    d_start: float = setting(-0.4, "first curriculum level (< 0: the easiest bar lowered by -level x 0.1 m).", min=-0.8, max=1.0)
+    d_start: float = setting(0.0, "first curriculum level (< 0: the easiest bar lowered by -level x 0.1 m).", min=-0.8, max=1.0)
     d_final: float = setting(1.0, "last curriculum level (1.0: the hard 0.18 m bar).", min=-0.8, max=1.0)
     d_step: float = setting(0.05, "curriculum step.", min=0.0)
     spread: float = setting(0.5, "levels are drawn from [L - spread, L].", min=0.0)
     p_easy: float = setting(0.3, "share of episodes at level 0 (the default difficulty) once L > 0.", min=0.0, max=1.0)
     window: int = setting(200, "episodes the promotion rate is taken over.", min=1)
-    promote: float = setting(0.7, "crossing rate that moves the curriculum on.", min=0.0, max=1.0)
+    promote: float = setting(0.3, "clean crossing rate that moves the curriculum on.", min=0.0, max=1.0)
     save_every: int = setting(50, "iterations between checkpoints (last.pt, model_N.pt, residual.onnx).", min=1)
     learning_rate: float = setting(1e-3, "PPO learning rate (adapted to a KL of 0.01).", min=0.0)
-    entropy_coef: float = setting(0.005, "PPO entropy bonus.", min=0.0)
+    entropy_coef: float = setting(0.0, "PPO entropy bonus (0.005 let the action noise grow and the robot fall more).", min=0.0)
     init_std: float = setting(0.3, "initial action noise (action units).", min=0.0)
     hidden: tuple[int, ...] = setting((256, 128, 64), "hidden layer sizes of actor and critic.")
     reward: BarRewardConfig = field(default_factory=BarRewardConfig)
@@ -111,8 +107,7 @@ def training_scene(rng: np.random.Generator, level: float, cfg: BarTrainConfig) 
     heading = bar.normal
     shift = float(rng.uniform(cfg.start_min, cfg.start_max)) - float(np.asarray(bar.center) @ heading)
     center = np.asarray(bar.center) + heading * shift
-    # The target well past the bar, so that reaching it never ends an episode before it counts.
-    target = center + heading * (cfg.residual.after + cfg.settle + 1.5) + bar.tangent * float(rng.uniform(-0.3, 0.3))
+    target = np.asarray(base.target[:2]) + heading * shift  # as far past the bar as in the family's scenes
     params = dict(bar.params)
     params["axis_z"] += 0.1 * min(level, 0.0)
     moved = Component(bar.kind, (float(center[0]), float(center[1])), bar.yaw, params)
@@ -161,7 +156,7 @@ class _Slot:
 
     def step(self, raw: np.ndarray, d_max: float) -> tuple[np.ndarray, float, bool, bool, str | None, float]:
         """Step with the walking policy's output ``raw`` for the prepared step."""
-        c, w, a = self.cfg, self.cfg.reward, self.a
+        w, a = self.cfg.reward, self.a
         q = self.teacher.finish(raw)
         self.obs, _, terminated, _, info = self.env.step(q, self.teacher.gait_phase)
         self.steps += 1
@@ -183,10 +178,9 @@ class _Slot:
         self.prev = a
         self.history.append(s)
         window = int(round(w.stall_s * CONTROL_HZ))
-        stalled = len(self.history) > window and s - self.history[-1 - window] < w.stall_m
-        over = s > c.residual.after + c.settle and bool(
-            np.all(br.sole_along(self.soles, self.bar)[:, 0] > self.bar.params["radius"] + 0.02)
-        )
+        # Only before the hand-back: past it the planner slows to the target on its own.
+        stalled = s < self.cfg.residual.after and len(self.history) > window and s - self.history[-1 - window] < w.stall_m
+        over = info.outcome == "success"  # the target, past the bar
         outcome = None
         if info.outcome == "fall":
             outcome = "fall"

@@ -35,8 +35,10 @@ MODE_POSTURE = {
 }
 
 
-#: The shipped bar residual of each walking policy it was trained on (``teachers/residuals/<name>.onnx``).
-BAR_RESIDUALS = {"fastsac": "bar_v1"}
+#: The default bar residual of each walking policy (``teachers/residuals/<name>.onnx``). None yet: the
+#: shipped ``bar_wip`` is still in training and crosses worse than the walking policy alone (issue 12
+#: note, RESULTS.md); name it here once it meets the issue's target.
+BAR_RESIDUALS: dict[str, str] = {}
 
 
 def default_bar_residual(walking_policy: str) -> str | None:
