@@ -51,8 +51,7 @@ def test_batched_walking_policy_rows_equal_single_calls(g1_assets):
     for _ in range(40):
         x = teacher.prepare(obs)
         xs.append(x)
-        w = teacher.walker
-        q = teacher.finish(w.session.run(None, {w._input: x[None]})[0][0])
+        q = teacher.finish(teacher.walker.run(x))
         obs, *_ = env.step(q, teacher.gait_phase)
     xs = np.stack(xs).astype(np.float32)
     single = np.concatenate([teacher.walker.session.run(None, {"actor_obs": x[None]})[0] for x in xs])

@@ -161,9 +161,7 @@ class PrivilegedTeacher:
 
     def act(self, obs: Observation, residual: np.ndarray | None = None) -> np.ndarray:
         """Joint targets; ``residual`` overrides the bar residual's own action (PPO training)."""
-        x = self.prepare(obs, residual)
-        w = self.walker
-        return self.finish(w.session.run(None, {w._input: x[None]})[0][0])
+        return self.finish(self.walker.run(self.prepare(obs, residual)))
 
     def label(self, obs: Observation) -> np.ndarray:
         """The expert's 29 joint targets for this state, with no exploration: a DAgger label.

@@ -212,10 +212,13 @@ class WalkingController:
         self.raw_action = np.asarray(raw_action, dtype=np.float32)
         return self.nominal + ACTION_SCALE * self.raw_action.astype(float)
 
+    def run(self, obs: np.ndarray) -> np.ndarray:
+        """The policy's raw output for one prepared input."""
+        return self.session.run(None, {self._input: obs[None]})[0][0]
+
     def act(self, state: np.ndarray, command) -> np.ndarray:
         """Advance the clock and the posture ramp, run the policy, return absolute joint targets."""
-        obs = self.prepare(state, command)
-        return self.finish(self.session.run(None, {self._input: obs[None]})[0][0])
+        return self.finish(self.run(self.prepare(state, command)))
 
 
 def batched_session(policy: str = "fastsac"):
