@@ -65,6 +65,8 @@ test: lint assets
 bench: assets
 	$(BIN)/python benchmarks/sim_speed.py
 	$(BIN)/python benchmarks/teacher_eval.py
+	$(BIN)/python benchmarks/teacher_eval.py --policy teacher+bar_wip --results benchmarks/results/teacher_eval_bar_wip.json
+	$(BIN)/python benchmarks/sim_speed.py --policy teacher+bar_wip --results benchmarks/results/sim_speed_bar_wip.json
 	$(BIN)/python benchmarks/collect_speed.py
 	$(BIN)/python benchmarks/sampler_speed.py
 	$(BIN)/python benchmarks/world_model_speed.py --dataset $(DEMO_DATASET)
