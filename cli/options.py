@@ -172,7 +172,7 @@ class RolloutOptions:
 
     policy: str = setting(
         "teacher",
-        f"Policy spec: 'teacher' or 'teacher:<walking policy>' ({' | '.join(sorted(POLICIES))}), with its shipped bar residual; "
+        f"Policy spec: 'teacher' or 'teacher:<walking policy>' ({' | '.join(sorted(POLICIES))}), with its default bar residual (none yet); '+bar_wip' the shipped one in training, "
         "'+none' for the walking policy alone at bars, '+FILE.onnx' for a residual of `dwmp train-bar-teacher` (e.g. an earlier checkpoint).",
     )
     scenes: str = setting(",".join(FAMILIES), "Comma-separated obstacle families (collect visits them round-robin).")

@@ -2,7 +2,7 @@
 
 One registry for ``dwmp eval`` and ``dwmp collect``:
 - ``teacher[:<walking policy>][+<bar residual>]`` — the privileged teacher (``fastsac`` by default,
-  or ``ppo``), with its bar-crossing residual (the shipped one by default; ``+none`` for the walking
+  or ``ppo``), with its bar-crossing residual (its default, ``BAR_RESIDUALS``; ``+bar_wip`` a shipped one; ``+none`` for the walking
   policy alone at bars, ``+runs/X/residual.onnx`` for one of ``dwmp train-bar-teacher``);
 - ``student:<RUN_DIR>[@last]`` — a ``dwmp finetune-student`` run (its best checkpoint, or the last).
 

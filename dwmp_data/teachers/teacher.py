@@ -36,7 +36,7 @@ MODE_POSTURE = {
 
 
 #: The default bar residual of each walking policy (``teachers/residuals/<name>.onnx``). None yet: the
-#: shipped ``bar_wip`` is still in training and crosses worse than the walking policy alone (issue 12
+#: shipped ``bar_wip`` is still in training: more clean bar crossings than the walking policy alone, but more falls (issue 12
 #: note, RESULTS.md); name it here once it meets the issue's target.
 BAR_RESIDUALS: dict[str, str] = {}
 
