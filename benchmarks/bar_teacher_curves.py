@@ -8,20 +8,15 @@ crossing, crossing after a touch, fall, stall) and the curriculum level, against
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+from student_curves import read  # a run directory's metrics.jsonl, or a kept copy of it
 
 OUTCOMES = (("crossed", "crossed cleanly"), ("touched", "crossed, bar touched"), ("fall", "fell"), ("stall", "stalled"))
-
-
-def read(run: Path) -> list[dict]:
-    f = run if run.suffix == ".jsonl" else run / "metrics.jsonl"
-    return [json.loads(ln) for ln in f.read_text().splitlines() if ln]
 
 
 def main() -> None:

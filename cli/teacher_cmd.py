@@ -36,8 +36,9 @@ def train_bar_teacher_command(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt (same settings)."),
 ) -> None:
     """Train the teacher's bar-crossing residual with PPO (rsl-rl-lib) in the project's MuJoCo world:
-    one-bar scenes of both splits' bands, episodes ending at the first obstacle contact, a curriculum
-    from a lowered bar up to the hard 0.18 m bar. Checkpoints double as exploration levels: an earlier
+    one-bar scenes of both splits' bands, every step in contact penalised and episodes ending at the
+    scene's target, a fall or a stall, a curriculum from the default bar (or a lowered one,
+    --d-start < 0) up to the hard 0.18 m bar. Checkpoints double as exploration levels: an earlier
     model_N.pt is a teacher still in training."""
     from dwmp_data.teachers.bar_training import train
 

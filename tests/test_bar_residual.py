@@ -180,7 +180,7 @@ def test_train_bar_teacher_survives_a_kill_and_resumes(tmp_path, g1_assets):
     assert (out / "model_6.pt").is_file() and (out / "residual_00006.onnx").is_file()
 
 
-def test_the_residual_acts_only_in_the_bar_zone(g1_assets, tmp_path):
+def test_the_residual_acts_only_in_the_bar_zone(g1_assets):
     """Until the pelvis enters a bar's zone the residual teacher is the walking policy alone, bit for
     bit; inside it, the residual's action changes the targets."""
     cfg = TeacherConfig()

@@ -28,6 +28,7 @@ import numpy as np
 
 from dwmp_data.errors import MissingError
 from dwmp_data.settings import setting
+from dwmp_data.sim.env import yaw_of
 from dwmp_data.sim.robot import ModelIndex, build_model
 from dwmp_data.sim.scenes import Component, SceneRecord
 from dwmp_data.spec import JOINT_NAMES, PRIVILEGED, STATE, Block, Layout
@@ -174,9 +175,7 @@ def residual_observation(
     """The residual's input (:data:`OBS`). ``nominal``: the walking policy's 29 nominal joint angles
     now (default + posture + residual offset); ``phase``: its gait clock (left, right)."""
     pos = PRIVILEGED.get(privileged, "base_pos_w")
-    quat = PRIVILEGED.get(privileged, "base_quat_w")
-    w, x, y, z = (float(v) for v in quat)
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    yaw = yaw_of(PRIVILEGED.get(privileged, "base_quat_w").astype(float))
     s, lat = bar_frame(bar, pos)
     rel = yaw - bar.yaw
     sole_rows = np.stack([sole_along(soles, bar), soles[..., 2]], axis=-1).reshape(-1)  # heel s, z, toe s, z per foot

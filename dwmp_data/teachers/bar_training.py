@@ -236,7 +236,7 @@ def _worker(conn, cfg: BarTrainConfig, seeds: list[int]) -> None:
 class BarVecEnv:
     """rsl-rl's VecEnv over worker processes of :class:`_Slot` environments."""
 
-    def __init__(self, cfg: BarTrainConfig, d_max: float | None = None):
+    def __init__(self, cfg: BarTrainConfig):
         import torch
 
         self.cfg = cfg
@@ -245,7 +245,7 @@ class BarVecEnv:
         self.max_episode_length = int(round(cfg.max_episode_s * CONTROL_HZ))
         self.device = "cpu"
         self.episode_length_buf = torch.zeros(cfg.envs, dtype=torch.long)
-        self.d_max = cfg.d_start if d_max is None else d_max
+        self.d_max = cfg.d_start  # train() sets a resumed run's level
         self.recent: list[tuple[str, float]] = []  # (outcome, difficulty) of finished episodes, newest last
         self.finished = 0
         ctx = mp.get_context("spawn")
