@@ -34,18 +34,30 @@ def train_bar_teacher_command(
         help="Run directory: last.pt, model_N.pt, residual.onnx (use it with --policy teacher+OUT/residual.onnx), metrics.jsonl.",
     ),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt (same settings)."),
+    init_from: Path | None = typer.Option(
+        None,
+        "--init-from",
+        help="Start a new run from another run's checkpoint (its last.pt or a model_N.pt): networks, optimiser and "
+        "curriculum level, with this run's settings (e.g. other --scenes); iterations count from 0 again.",
+    ),
 ) -> None:
     """Train the teacher's bar-crossing residual with PPO (rsl-rl-lib) in the project's MuJoCo world:
-    one-bar scenes of both splits' bands, every step in contact penalised and episodes ending at the
+    one-bar scenes of both splits' bands (and, with --scenes, the multi-obstacle families' own
+    scenes), every step in contact penalised and episodes ending at the
     scene's target, a fall or a stall, a curriculum from the default bar (or a lowered one,
     --d-start < 0) up to the hard 0.18 m bar. Checkpoints double as exploration levels: an earlier
-    model_N.pt is a teacher still in training."""
+    model_N.pt is a teacher still in training; --init-from fine-tunes another run's residual."""
     from dwmp_data.teachers.bar_training import train
 
     cfg = dataclasses.replace(cfg, reward=reward, residual=residual)
     saved = out_dir / "config.json"
+    if init_from is not None and resume:
+        raise UsageError("--init-from starts a new run; --resume continues one: pass one of them")
+    if init_from is not None and not init_from.is_file():
+        raise UsageError(f"--init-from {init_from}: no such checkpoint file")
     if resume and saved.exists():
-        before = json.loads(saved.read_text())
+        # Settings a run's config.json predates ran at their defaults.
+        before = {**json.loads(json.dumps(dataclasses.asdict(BarTrainConfig()))), **json.loads(saved.read_text())}
         now = json.loads(json.dumps(dataclasses.asdict(cfg)))
         changed = sorted(k for k in now if k != "iterations" and before.get(k) != now[k])
         if changed:
@@ -76,7 +88,7 @@ def train_bar_teacher_command(
             )
 
         try:
-            summary = train(cfg, out_dir, resume=resume, progress=on_iteration)
+            summary = train(cfg, out_dir, resume=resume, progress=on_iteration, init_from=init_from)
         except KeyboardInterrupt:
             raise typer.Exit(130) from None
     out.print(

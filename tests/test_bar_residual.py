@@ -143,6 +143,29 @@ def test_training_scenes_keep_the_family_bands_and_lower_the_bar_below_level_zer
             assert abs(bar.yaw) <= math.radians(20) + 1e-9
 
 
+def test_multi_obstacle_training_scenes_are_the_familys_own_with_its_bar_lowered_below_level_zero():
+    from dwmp_data.errors import UsageError
+
+    rng = np.random.default_rng(1)
+    cfg = BarTrainConfig(scenes="bar,mbar,mceilbar")
+    seen = set()
+    for level in (-0.4, 0.0, 0.5):
+        for _ in range(30):
+            sc = training_scene(rng, level, cfg)
+            seen.add(sc.family)
+            if sc.family == "bar":
+                continue
+            own = make_scene(sc.family, sc.split, sc.seed, max(level, 0.0))
+            assert sc.target == own.target and [c.kind for c in sc.components] == [c.kind for c in own.components]
+            for c, o in zip(sc.components, own.components):
+                assert c.center == o.center and c.yaw == o.yaw
+                drop = 0.1 * min(level, 0.0) if c.kind == "bar" else 0.0
+                assert c.params == {**o.params, **({"axis_z": o.params["axis_z"] + drop} if c.kind == "bar" else {})}
+    assert seen == {"bar", "mbar", "mceilbar"}
+    with pytest.raises(UsageError, match="ceil has none"):
+        BarTrainConfig(scenes="bar,ceil")
+
+
 def test_the_teacher_without_a_residual_file_says_how_to_get_one(g1_assets):
     from dwmp_data.errors import MissingError
 
@@ -178,6 +201,24 @@ def test_train_bar_teacher_survives_a_kill_and_resumes(tmp_path, g1_assets):
     assert [row["iteration"] for row in rows] == list(range(6))  # the killed run's unsaved rows are redone once
     assert rows[-1]["env_steps"] == 6 * 4 * 8
     assert (out / "model_6.pt").is_file() and (out / "residual_00006.onnx").is_file()
+
+    # A run saved before a setting existed resumes with it at its default.
+    saved = json.loads((out / "config.json").read_text())
+    del saved["scenes"]
+    (out / "config.json").write_text(json.dumps(saved))
+    assert dwmp(*args, "--iterations", "7", "--resume").returncode == 0
+
+    # A new run from this one's checkpoint, on other scenes; a checkpoint of other networks is refused.
+    tuned = tmp_path / "tuned"
+    fine = [*args[:-1], str(tuned), "--scenes", "mbar", "--iterations", "2", "--init-from", str(out / "last.pt")]
+    done = dwmp(*fine)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tuned / "config.json").read_text())["init_from"] == str(out / "last.pt")
+    assert [json.loads(x)["iteration"] for x in (tuned / "metrics.jsonl").read_text().splitlines()] == [0, 1]
+    other = dwmp(*args[:-1], str(tmp_path / "other"), "--hidden", "16", "--init-from", str(out / "last.pt"))
+    assert other.returncode == 2 and "not a checkpoint of this residual" in " ".join(other.stderr.split()), other.stderr
+    assert not (tmp_path / "other" / "last.pt").exists()
+    assert dwmp(*fine, "--resume").returncode == 2
 
 
 def test_the_residual_acts_only_in_the_bar_zone(g1_assets):

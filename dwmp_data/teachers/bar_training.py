@@ -19,6 +19,7 @@ import contextlib
 import json
 import math
 import multiprocessing as mp
+import pickle
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -26,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dwmp_data.settings import setting
+from dwmp_data.errors import UsageError
+from dwmp_data.settings import check_settings, setting
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
-from dwmp_data.sim.scenes import Component, SceneRecord, make_scene
+from dwmp_data.sim.scenes import FAMILY_COMPONENTS, Component, SceneRecord, make_scene, parse_families
 from dwmp_data.spec import CONTROL_HZ, PRIVILEGED, STATE
 from dwmp_data.teachers import bar_residual as br
 from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
@@ -75,6 +77,12 @@ class BarTrainConfig:
     iterations: int = setting(1500, "PPO iterations in all (a resumed run continues to this).", min=1)
     seed: int = setting(0, "seeds the scenes, the environments and the networks.", min=0)
     max_episode_s: float = setting(12.0, "s: an episode that has not crossed by then is cut (a time-out, bootstrapped).", min=1)
+    scenes: str = setting(
+        "bar",
+        "scene families trained in, comma-separated, each with a bar: bar (one bar, the start drawn start-min..start-max "
+        "before it), mbar, mceilbar (the family's own scenes: the arrival after a ceiling or slit and the hand-back "
+        "before one are learnt too).",
+    )
     start_min: float = setting(0.9, "m: nearest start to the bar's axis.", min=0.3)
     start_max: float = setting(2.6, "m: farthest start to the bar's axis (arrivals at walking speed).", min=0.3)
     #: Curriculum over a level L: bars drawn at levels U(L - spread, L) (a level 0 with p_easy once
@@ -97,21 +105,43 @@ class BarTrainConfig:
     residual: br.BarResidualConfig = field(default_factory=br.BarResidualConfig)
     walking_policy: str = setting("fastsac", "the walking policy under the residual.")
 
+    def __post_init__(self):
+        check_settings(self)
+        without = [f for f in parse_families(self.scenes) if "bar" not in FAMILY_COMPONENTS[f]]
+        if without:
+            raise UsageError(f"the bar residual trains only in scenes with a bar; {', '.join(without)} has none")
+
+    @property
+    def families(self) -> tuple[str, ...]:
+        return tuple(parse_families(self.scenes))
+
 
 def training_scene(rng: np.random.Generator, level: float, cfg: BarTrainConfig) -> SceneRecord:
-    """A one-bar scene from either split's bands, its bar ``start_min..start_max`` ahead, at a
-    curriculum ``level`` (see :class:`BarTrainConfig`)."""
+    """A training scene at a curriculum ``level`` (see :class:`BarTrainConfig`) from either split's
+    bands, its family drawn from ``cfg.scenes``: for ``bar`` one bar ``start_min..start_max`` ahead,
+    for a multi-obstacle family that family's own scene; a level < 0 lowers its bar."""
     split = "seen" if rng.random() < 0.5 else "unseen"
-    base = make_scene("bar", split, int(rng.integers(0, 2**31 - 1)), float(max(level, 0.0)))
+    families = cfg.families
+    family = families[int(rng.integers(0, len(families)))] if len(families) > 1 else families[0]
+    base = make_scene(family, split, int(rng.integers(0, 2**31 - 1)), float(max(level, 0.0)))
+    drop = 0.1 * min(level, 0.0)
+    if family != "bar":
+        parts = tuple(_lowered(c, drop) for c in base.components)
+        return SceneRecord(family, split, base.seed, base.difficulty, parts, base.target)
     bar = base.components[0]
     heading = bar.normal
     shift = float(rng.uniform(cfg.start_min, cfg.start_max)) - float(np.asarray(bar.center) @ heading)
     center = np.asarray(bar.center) + heading * shift
     target = np.asarray(base.target[:2]) + heading * shift  # as far past the bar as in the family's scenes
-    params = dict(bar.params)
-    params["axis_z"] += 0.1 * min(level, 0.0)
-    moved = Component(bar.kind, (float(center[0]), float(center[1])), bar.yaw, params)
+    moved = _lowered(Component(bar.kind, (float(center[0]), float(center[1])), bar.yaw, bar.params), drop)
     return SceneRecord("bar", split, base.seed, base.difficulty, (moved,), (float(target[0]), float(target[1]), 0.0))
+
+
+def _lowered(c: Component, drop: float) -> Component:
+    """``c``, a bar lowered by ``-drop`` m (drop <= 0; other components as they are)."""
+    if c.kind != "bar" or drop == 0.0:
+        return c
+    return Component(c.kind, c.center, c.yaw, {**c.params, "axis_z": c.params["axis_z"] + drop})
 
 
 class _Slot:
@@ -133,7 +163,7 @@ class _Slot:
         else:
             d = float(self.rng.uniform(max(d_max - c.spread, min(c.d_start, 0.0)), d_max))
         self.scene = training_scene(self.rng, d, c)
-        self.bar = self.scene.components[0]
+        self.bar = next(c for c in self.scene.components if c.kind == "bar")
         seed = int(self.rng.integers(0, 2**31 - 1))
         self.obs = self.env.reset(self.scene, seed)
         self.teacher.reset(self.scene, seed)
@@ -178,8 +208,10 @@ class _Slot:
         self.prev = a
         self.history.append(s)
         window = int(round(w.stall_s * CONTROL_HZ))
-        # Only before the hand-back: past it the planner slows to the target on its own.
-        stalled = s < self.cfg.residual.after and len(self.history) > window and s - self.history[-1 - window] < w.stall_m
+        # Only where the residual acts: past the hand-back the planner slows to the target on its own,
+        # and before the zone (a multi-obstacle scene's ceiling or slit) the teacher walks unchanged.
+        zone = -self.cfg.residual.before <= s < self.cfg.residual.after
+        stalled = zone and len(self.history) > window and s - self.history[-1 - window] < w.stall_m
         over = info.outcome == "success"  # the target, past the bar
         outcome = None
         if info.outcome == "fall":
@@ -359,11 +391,13 @@ def _policy_std(runner) -> float:
     return float(p.detach().abs().mean()) if p is not None else math.nan
 
 
-def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None) -> dict:
+def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None, init_from: Path | None = None) -> dict:
     """Train (or continue) a residual in ``out``: ``model_<it>.pt`` checkpoints, ``last.pt``,
     ``metrics.jsonl`` (one line per iteration), ``residual.onnx`` (the last actor) and
     ``residual_<it>.onnx`` (each saved actor: the exploration levels of a teacher still in training,
-    ``--policy teacher+OUT/residual_00100.onnx``)."""
+    ``--policy teacher+OUT/residual_00100.onnx``). ``init_from``, another run's checkpoint, starts a
+    new run from its networks, optimiser and curriculum level (fine-tuning on other scenes or
+    rewards); its iteration count starts again at 0."""
     import torch
     from rsl_rl.runners import OnPolicyRunner
 
@@ -378,6 +412,14 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None) -
         if resume and last.exists():
             infos = runner.load(str(last)) or {}
             env.d_max = infos.get("d_max", env.d_max)  # the curriculum goes on where it was
+        elif init_from is not None:
+            try:
+                load = {"actor": True, "critic": True, "optimizer": True, "iteration": False}
+                infos = runner.load(str(init_from), load_cfg=load) or {}
+            except (RuntimeError, KeyError, OSError, EOFError, pickle.UnpicklingError) as e:
+                why = "its layer shapes differ (--hidden?)" if "size mismatch" in str(e) else type(e).__name__
+                raise UsageError(f"--init-from {init_from}: not a checkpoint of this residual's networks: {why}") from None
+            env.d_max = infos.get("d_max", env.d_max)
         else:  # a residual starts as no change: the walking policy alone, exploring around it
             import torch
 
@@ -386,7 +428,12 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None) -
                 head.weight.mul_(0.01)
                 head.bias.zero_()
         start = 0 if runner.current_learning_iteration is None else runner.current_learning_iteration + 1
-        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+        saved = asdict(cfg)
+        if not resume:  # a resumed run keeps the record of where its first iteration came from
+            saved["init_from"] = None if init_from is None else str(init_from)
+        elif (out / "config.json").exists():
+            saved["init_from"] = json.loads((out / "config.json").read_text()).get("init_from")
+        (out / "config.json").write_text(json.dumps(saved, indent=1))
         log = out / "metrics.jsonl"
         if log.exists():  # rows past the checkpoint are redone: drop them
             kept = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln)["iteration"] < start]
