@@ -22,6 +22,14 @@ TRAIN = Group(
 )
 
 
+def _with_defaults(saved: dict, defaults: dict) -> dict:
+    """``saved`` with the settings it lacks (nested ones too) at their ``defaults``."""
+    out = dict(defaults)
+    for k, v in saved.items():
+        out[k] = _with_defaults(v, defaults[k]) if isinstance(v, dict) and isinstance(defaults.get(k), dict) else v
+    return out
+
+
 @friendly
 @with_configs(cfg=TRAIN, reward=Group(BarRewardConfig, "Reward", prefix="w_"), residual=Group(BarResidualConfig, "Residual"))
 def train_bar_teacher_command(
@@ -57,7 +65,7 @@ def train_bar_teacher_command(
         raise UsageError(f"--init-from {init_from}: no such checkpoint file")
     if resume and saved.exists():
         # Settings a run's config.json predates ran at their defaults.
-        before = {**json.loads(json.dumps(dataclasses.asdict(BarTrainConfig()))), **json.loads(saved.read_text())}
+        before = _with_defaults(json.loads(saved.read_text()), json.loads(json.dumps(dataclasses.asdict(BarTrainConfig()))))
         now = json.loads(json.dumps(dataclasses.asdict(cfg)))
         changed = sorted(k for k in now if k != "iterations" and before.get(k) != now[k])
         if changed:

@@ -108,6 +108,16 @@ def test_sole_kinematics_are_the_simulators_own(g1_assets):
         ends = sorted([env.d.geom_xpos[g] - axis, env.d.geom_xpos[g] + axis], key=lambda p: p @ fwd)
         np.testing.assert_allclose(soles[k], np.array(ends), atol=1e-5)  # the state is float32
         assert (soles[k, 1] - soles[k, 0]) @ fwd > 0.15  # rear end first
+    # Every foot capsule: each foot's clearance is MuJoCo's own distance from the foot to the bar.
+    ends, radius = teacher.feet()
+    assert ends.shape[:2] == radius.shape and ends.shape[1] >= 5
+    clear = br.sole_clearance(ends, scene.components[0], radius).min(axis=1)
+    bar_geom = next(g for g in range(env.m.ngeom) if env.m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER)
+    for k, name in enumerate(br.SOLE_GEOMS):
+        body = env.m.geom_bodyid[mujoco.mj_name2id(env.m, mujoco.mjtObj.mjOBJ_GEOM, name)]
+        geoms = [g for g in range(env.m.ngeom) if env.m.geom_bodyid[g] == body and env.m.geom_contype[g]]
+        own = min(mujoco.mj_geomDistance(env.m, env.d, g, bar_geom, 5.0, None) for g in geoms)
+        assert clear[k] == pytest.approx(own, abs=1e-4)
 
 
 def test_sole_clearance_is_the_distance_to_the_bar_surface():
@@ -204,7 +214,7 @@ def test_train_bar_teacher_survives_a_kill_and_resumes(tmp_path, g1_assets):
 
     # A run saved before a setting existed resumes with it at its default.
     saved = json.loads((out / "config.json").read_text())
-    del saved["scenes"]
+    del saved["scenes"], saved["reward"]["clearance_of"]
     (out / "config.json").write_text(json.dumps(saved))
     assert dwmp(*args, "--iterations", "7", "--resume").returncode == 0
 

@@ -134,6 +134,17 @@ class SoleKinematics:
         assert min(self.geoms) >= 0, "sole geoms not found in the G1 model"
         self.half = np.array([self.m.geom_size[g][1] for g in self.geoms])
         self.bodies = [int(self.m.geom_bodyid[g]) for g in self.geoms]
+        m = self.m
+        self.foot_geoms = [
+            [
+                g
+                for g in range(m.ngeom)
+                if m.geom_bodyid[g] == b and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE and m.geom_contype[g]
+            ]
+            for b in self.bodies
+        ]
+        assert len({len(f) for f in self.foot_geoms}) == 1, "both feet must have as many collision capsules"
+        self.foot_radius = np.array([[m.geom_size[g][0] for g in f] for f in self.foot_geoms])  # (2, capsules)
 
     def __call__(self, state: np.ndarray, privileged: np.ndarray) -> np.ndarray:
         """(2 feet, 2 ends, xyz): the rear and front end of each sole capsule's axis."""
@@ -149,18 +160,30 @@ class SoleKinematics:
             out[k] = (a, b) if (b - a) @ fwd >= 0 else (b, a)
         return out
 
+    def feet(self) -> tuple[np.ndarray, np.ndarray]:
+        """(2 feet, capsules, 2 ends, xyz) and (2, capsules) radii: every collision capsule of both feet
+        (the sole's central one among them), at the state last given to ``__call__``: a yawed or
+        rolled foot's outer and toe capsules meet a bar before the central one does."""
+        ends = []
+        for geoms in self.foot_geoms:
+            c = self.d.geom_xpos[geoms]
+            axis = self.d.geom_xmat[geoms].reshape(-1, 3, 3)[:, :, 2] * self.m.geom_size[geoms][:, 1:2]
+            ends.append(np.stack([c - axis, c + axis], axis=1))
+        return np.stack(ends), self.foot_radius
+
 
 def sole_along(soles: np.ndarray, bar: Component) -> np.ndarray:
     """(2, 2) of the sole ends: along the bar's normal from its axis."""
     return (soles[..., :2] - np.asarray(bar.center)) @ bar.normal
 
 
-def sole_clearance(soles: np.ndarray, bar: Component) -> np.ndarray:
-    """(2,) metres between each sole capsule and the bar's surface in the bar's normal plane (<0: inside)."""
-    p = np.stack([sole_along(soles, bar), soles[..., 2] - bar.params["axis_z"]], axis=-1)  # (2 feet, 2 ends, 2)
-    seg = p[:, 1] - p[:, 0]
-    t = np.clip(-np.einsum("ij,ij->i", p[:, 0], seg) / np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(p[:, 0] + t[:, None] * seg, axis=-1) - bar.params["radius"] - SOLE_RADIUS
+def sole_clearance(soles: np.ndarray, bar: Component, radius: float | np.ndarray = SOLE_RADIUS) -> np.ndarray:
+    """(...,) metres between each capsule (..., 2 ends, xyz) of ``radius`` and the bar's surface
+    (<0: inside): in the bar's normal plane, where the bar is a disc (it spans the whole path)."""
+    p = np.stack([sole_along(soles, bar), soles[..., 2] - bar.params["axis_z"]], axis=-1)  # (..., 2 ends, 2)
+    a, seg = p[..., 0, :], p[..., 1, :] - p[..., 0, :]
+    t = np.clip(-(a * seg).sum(-1) / np.maximum((seg * seg).sum(-1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(a + t[..., None] * seg, axis=-1) - bar.params["radius"] - radius
 
 
 def residual_observation(

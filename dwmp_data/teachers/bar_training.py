@@ -49,8 +49,13 @@ class BarRewardConfig:
 
     progress: float = setting(2.0, "x forward speed along the bar's normal (clipped to [-0.5, 1] m/s), per second.", min=0)
     alive: float = setting(0.0, "per second upright (0: standing before the bar must not pay).", min=0)
-    clearance: float = setting(4.0, "penalty x sum over soles of exp(-clearance / clearance-scale), per second.", min=0)
-    clearance_scale: float = setting(0.03, "m: how near the bar a sole starts to cost.", min=1e-4)
+    clearance: float = setting(4.0, "penalty x sum over feet of exp(-clearance / clearance-scale), per second.", min=0)
+    clearance_scale: float = setting(0.03, "m: how near the bar a foot starts to cost.", min=1e-4)
+    clearance_of: str = setting(
+        "foot",
+        "a foot's clearance: foot (its nearest collision capsule: a yawed or rolled foot's toe corners clip the bar "
+        "first) or sole (the central sole capsule alone, as runs before 2026-12-21 had it).",
+    )
     action: float = setting(0.5, "penalty x mean squared residual action, per second.", min=0)
     action_rate: float = setting(0.5, "penalty x mean squared change of the residual action, per second.", min=0)
     tilt: float = setting(2.0, "penalty x |gravity_xy|^2 in the pelvis frame, per second.", min=0)
@@ -67,6 +72,10 @@ class BarRewardConfig:
     )
     stall_m: float = setting(0.15, "m of progress along the bar's normal that must be made ...", min=0)
     stall_s: float = setting(2.5, "... within this many seconds.", min=0.1)
+
+    def __post_init__(self):
+        if self.clearance_of not in ("foot", "sole"):
+            raise UsageError(f"clearance_of must be foot or sole, got {self.clearance_of!r}")
 
 
 @dataclass(frozen=True)
@@ -195,7 +204,11 @@ class _Slot:
         v = (s - self.s) / DT
         self.s = s
         g = STATE.get(self.obs.state, "gravity_b")
-        clear = br.sole_clearance(self.soles, self.bar)
+        if w.clearance_of == "foot":
+            ends, radius = self.teacher.feet()
+            clear = br.sole_clearance(ends, self.bar, radius).min(axis=1)
+        else:
+            clear = br.sole_clearance(self.soles, self.bar)
         r = (
             w.progress * min(max(v, -0.5), 1.0)
             + w.alive

@@ -122,6 +122,12 @@ class PrivilegedTeacher:
             self._soles = br.SoleKinematics(self.cfg.walking_policy)
         return self._soles(obs.state, obs.privileged)
 
+    def feet(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every collision capsule of both feet at the state last given to :meth:`soles`
+        (:meth:`bar_residual.SoleKinematics.feet`)."""
+        assert self._soles is not None, "soles() first: feet() reads its kinematics"
+        return self._soles.feet()
+
     def residual_input(self, obs: Observation, bar, soles: np.ndarray | None = None) -> np.ndarray:
         """The bar residual's observation (:data:`bar_residual.OBS`) of ``obs`` with respect to ``bar``."""
         soles = self.soles(obs) if soles is None else soles
