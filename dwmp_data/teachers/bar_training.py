@@ -59,8 +59,12 @@ class BarRewardConfig:
     action: float = setting(0.5, "penalty x mean squared residual action, per second.", min=0)
     action_rate: float = setting(0.5, "penalty x mean squared change of the residual action, per second.", min=0)
     tilt: float = setting(2.0, "penalty x |gravity_xy|^2 in the pelvis frame, per second.", min=0)
-    crossed: float = setting(20.0, "terminal reward: over the bar with nothing touched.", min=0)
-    crossed_touched: float = setting(5.0, "terminal reward: over the bar, having touched it.", min=0)
+    crossed: float = setting(20.0, "terminal reward: at the scene's target past the bar, no obstacle touched on the way.", min=0)
+    crossed_touched: float = setting(
+        5.0,
+        "terminal reward: at the target, having touched an obstacle (the bar, or a multi-obstacle scene's ceiling or slit).",
+        min=0,
+    )
     contact: float = setting(
         0.5,
         "penalty per control step with an obstacle contact (training goes on through it: a terminal penalty taught stopping before the bar).",
