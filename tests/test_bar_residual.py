@@ -176,6 +176,21 @@ def test_multi_obstacle_training_scenes_are_the_familys_own_with_its_bar_lowered
         BarTrainConfig(scenes="bar,ceil")
 
 
+def test_overspeed_costs_only_above_its_speed_and_grows_with_its_square():
+    import dataclasses
+
+    from dwmp_data.teachers.bar_training import DT, BarRewardConfig, step_reward
+
+    plain, fast = BarRewardConfig(), dataclasses.replace(BarRewardConfig(), overspeed=3.0, overspeed_mps=0.8)
+    args = (np.array([0.05, 0.2]), np.full(br.ACTION.size, 0.1), np.zeros(br.ACTION.size), np.array([0.0, 0.1, -0.99]), False)
+    for v in (-0.2, 0.5, 0.8):
+        assert step_reward(fast, v, *args) == step_reward(plain, v, *args)
+    for v in (1.0, 1.5, 2.3):
+        assert step_reward(plain, v, *args) - step_reward(fast, v, *args) == pytest.approx(3.0 * (v - 0.8) ** 2 * DT)
+    touched = step_reward(plain, 0.5, *args[:-1], True)
+    assert step_reward(plain, 0.5, *args) - touched == pytest.approx(plain.contact)
+
+
 def test_the_teacher_without_a_residual_file_says_how_to_get_one(g1_assets):
     from dwmp_data.errors import MissingError
 

@@ -56,6 +56,13 @@ class BarRewardConfig:
         "a foot's clearance: foot (its nearest collision capsule: a yawed or rolled foot's toe corners clip the bar "
         "first) or sole (the central sole capsule alone, as runs before 2026-12-21 had it).",
     )
+    overspeed: float = setting(
+        0.0,
+        "penalty x (speed along the bar's normal - overspeed-mps)^2 above it, per second (a residual that runs at the "
+        "bar arrives at the next obstacle before its posture has settled).",
+        min=0,
+    )
+    overspeed_mps: float = setting(0.8, "m/s: the speed above which overspeed costs (the walking policy walks ~0.5).", min=0)
     action: float = setting(0.5, "penalty x mean squared residual action, per second.", min=0)
     action_rate: float = setting(0.5, "penalty x mean squared change of the residual action, per second.", min=0)
     tilt: float = setting(2.0, "penalty x |gravity_xy|^2 in the pelvis frame, per second.", min=0)
@@ -157,6 +164,22 @@ def _lowered(c: Component, drop: float) -> Component:
     return Component(c.kind, c.center, c.yaw, {**c.params, "axis_z": c.params["axis_z"] + drop})
 
 
+def step_reward(
+    w: BarRewardConfig, v: float, clear: np.ndarray, a: np.ndarray, prev: np.ndarray, gravity_b: np.ndarray, contact: bool
+) -> float:
+    """One control step's reward before the terminal ones: ``v`` m/s along the bar's normal, ``clear``
+    (2,) each foot's clearance, ``a`` / ``prev`` this and the last residual action."""
+    return (
+        w.progress * min(max(v, -0.5), 1.0)
+        + w.alive
+        - w.clearance * float(np.exp(-np.maximum(clear, 0.0) / w.clearance_scale).sum())
+        - w.overspeed * max(v - w.overspeed_mps, 0.0) ** 2
+        - w.action * float(np.mean(a**2))
+        - w.action_rate * float(np.mean((a - prev) ** 2))
+        - w.tilt * float(gravity_b[0] ** 2 + gravity_b[1] ** 2)
+    ) * DT - w.contact * float(contact)
+
+
 class _Slot:
     """One environment of a worker: env, teacher, its episode's bar and bookkeeping."""
 
@@ -213,14 +236,7 @@ class _Slot:
             clear = br.sole_clearance(ends, self.bar, radius).min(axis=1)
         else:
             clear = br.sole_clearance(self.soles, self.bar)
-        r = (
-            w.progress * min(max(v, -0.5), 1.0)
-            + w.alive
-            - w.clearance * float(np.exp(-np.maximum(clear, 0.0) / w.clearance_scale).sum())
-            - w.action * float(np.mean(a**2))
-            - w.action_rate * float(np.mean((a - self.prev) ** 2))
-            - w.tilt * float(g[0] ** 2 + g[1] ** 2)
-        ) * DT - w.contact * float(info.contact)
+        r = step_reward(w, v, clear, a, self.prev, g, info.contact)
         self.touched |= info.contact
         self.prev = a
         self.history.append(s)
