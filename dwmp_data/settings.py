@@ -24,3 +24,8 @@ def check_settings(cfg) -> None:
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             rng = f"in [{lo}, {hi}]" if lo is not None and hi is not None else f">= {lo}" if lo is not None else f"<= {hi}"
             raise UsageError(f"{f.name} must be {rng}, got {v}")
+
+
+def check_choice(value: str, choices: tuple[str, ...], what: str) -> None:
+    if value not in choices:
+        raise UsageError(f"unknown {what} {value!r}; choose one of {', '.join(choices)}")

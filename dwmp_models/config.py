@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import TYPE_CHECKING
 
 from dwmp_data.errors import UsageError
-from dwmp_data.settings import check_settings, setting
+from dwmp_data.settings import check_choice, check_settings, setting
 from dwmp_data.spec import DEPTH_SHAPE
 
 if TYPE_CHECKING:
@@ -22,11 +22,6 @@ if TYPE_CHECKING:
 MODEL_KINDS = ("dwmp", "dreamer", "vae")
 EVAL_PARTS = ("val", "train", "all")  # the episode parts of dwmp_data.sampler.WindowSampler
 DEVICES = ("cpu", "cuda")
-
-
-def check_choice(value: str, choices: tuple[str, ...], what: str) -> None:
-    if value not in choices:
-        raise UsageError(f"unknown {what} {value!r}; choose one of {', '.join(choices)}")
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from dwmp_data.errors import UsageError
-from dwmp_data.settings import check_settings, setting
+from dwmp_data.settings import check_choice, check_settings, setting
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import FAMILY_COMPONENTS, Component, SceneRecord, make_scene, parse_families
 from dwmp_data.spec import CONTROL_HZ, PRIVILEGED, STATE
@@ -36,6 +36,7 @@ from dwmp_data.teachers import bar_residual as br
 from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
 
 DT = 1.0 / CONTROL_HZ
+CLEARANCE_OF = ("foot", "sole")  # a foot's nearest collision capsule, or its central sole capsule alone
 
 
 @dataclass(frozen=True)
@@ -85,8 +86,8 @@ class BarRewardConfig:
     stall_s: float = setting(2.5, "... within this many seconds.", min=0.1)
 
     def __post_init__(self):
-        if self.clearance_of not in ("foot", "sole"):
-            raise UsageError(f"clearance_of must be foot or sole, got {self.clearance_of!r}")
+        check_settings(self)
+        check_choice(self.clearance_of, CLEARANCE_OF, "clearance_of")
 
 
 @dataclass(frozen=True)
@@ -142,6 +143,7 @@ def training_scene(rng: np.random.Generator, level: float, cfg: BarTrainConfig) 
     for a multi-obstacle family that family's own scene; a level < 0 lowers its bar."""
     split = "seen" if rng.random() < 0.5 else "unseen"
     families = cfg.families
+    # One family draws nothing: a one-bar run's scenes stay those of the runs before --scenes existed.
     family = families[int(rng.integers(0, len(families)))] if len(families) > 1 else families[0]
     base = make_scene(family, split, int(rng.integers(0, 2**31 - 1)), float(max(level, 0.0)))
     drop = 0.1 * min(level, 0.0)
