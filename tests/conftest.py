@@ -7,6 +7,10 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The tests' models are tiny: on a shared 2-core machine one torch thread trains them up to 6x faster
+# than two (the Koopman eigenvalue fit: 57 vs 333 ms a step beside a training run), in this process
+# and in the commands it starts. Set before torch is imported; a caller's own setting wins.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 
@@ -104,17 +108,6 @@ def collect_tiny(path, workers: int = 0, episodes: int = TINY["episodes"]):
     return collect_to_dataset(
         plan, episodes, policy_factory("teacher", "all"), collect_env(), workers, path, "local/tiny", log=lambda *_: None
     )
-
-
-@pytest.fixture
-def one_thread():
-    """A tiny model trains many times faster on one torch thread than on two when the CPUs are shared."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="session")

@@ -174,7 +174,7 @@ def model_and_norm(store):
 
 def test_evaluate_reports_the_baselines_beside_koopman(store, model_and_norm):
     model, norm = model_and_norm
-    cfg = replace(EVAL, part="train", windows=10_000)  # every training window
+    cfg = replace(EVAL, part="train", windows=10_000, batch=128)  # every training window (828), in few batches
     res = evaluate(model, store, norm, cfg)
     hs = [k for k in HORIZONS if k <= cfg.horizon]
     for m in res.values():
@@ -189,11 +189,12 @@ def test_evaluate_reports_the_baselines_beside_koopman(store, model_and_norm):
     # candidates), and the actions only add information
     assert m["dmdc_mse@1"] < m["dmd_mse@1"] < m["copy_last_prop_mse@1"]
     assert m["dmd_mse@1"] < m["copy_last_prop_mse@8"]
-    # one fit per call, on the train part: the same numbers as a fit passed in
+    # one fit per call, on the train part: the same numbers as a fit passed in (on fewer windows)
+    few = replace(cfg, windows=24)
     fitted = fit_baselines(store, training_episodes(store, cfg.val_fraction), norm)
-    again = evaluate(model, store, norm, cfg, baselines=fitted)["all"]
-    assert all(again[f"{n}_mse@{k}"] == m[f"{n}_mse@{k}"] for n in ("dmd", "dmdc") for k in hs)
-    none = evaluate(model, store, norm, cfg, baselines={})["all"]
+    own, again = (evaluate(model, store, norm, few, baselines=b)["all"] for b in (None, fitted))
+    assert all(again[f"{n}_mse@{k}"] == own[f"{n}_mse@{k}"] for n in ("dmd", "dmdc") for k in hs)
+    none = evaluate(model, store, norm, few, baselines={})["all"]
     assert not any(k.startswith("dmd") for k in none) and "copy_last_prop_mse@1" in none
 
 

@@ -529,7 +529,15 @@ def test_serve_prints_the_web_viewer_address(tiny_dataset, stop):
     ]
     env = dict(os.environ, COLUMNS="300")
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=Path(__file__).parents[1]
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        cwd=Path(__file__).parents[1],
+        # A test run started in the background (`pytest &`) ignores SIGINT, and so would the command
+        # it starts: Python installs no KeyboardInterrupt handler for an inherited SIG_IGN.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline, seen = time.monotonic() + 120, ""

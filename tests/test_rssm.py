@@ -286,7 +286,7 @@ def test_reward_targets_are_shifted_to_the_next_steps_features(dreamer_and_batch
     assert reward_term(f0) > 1e-3
 
 
-def test_a_reward_of_the_next_frame_alone_is_learnt(one_thread):
+def test_a_reward_of_the_next_frame_alone_is_learnt():
     """Frames are i.i.d. near (0.2) or far (0.8) walls and reward[t] = +1 if frame t + 1 is far, else -1:
     only the features of step t + 1 can know it (from step t it is a coin flip, error >= 1)."""
     torch.manual_seed(0)

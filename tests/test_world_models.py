@@ -101,7 +101,7 @@ def test_depth_dreamer_overfits_a_tiny_depth_dataset(windows):
     assert final < 0.15 * first, f"depth MSE {first:.4f} -> {final:.4f}"
 
 
-def test_dreamer_baseline_learns_real_windows(windows, one_thread):
+def test_dreamer_baseline_learns_real_windows(windows):
     """The DreamerV3-style baseline (categorical latents, symlog) trains on real windows: finite terms,
     categorical latents, and its loss falls on a fixed batch within a few dozen steps (~390 -> ~90 here)."""
     torch.manual_seed(0)
