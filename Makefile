@@ -59,8 +59,12 @@ lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
+# Two test processes, a test file each at a time (its module fixtures built once): the suite's tests
+# are mostly one-core (one torch thread, see tests/conftest.py) and this machine has two.
+TEST_WORKERS ?= 2
+
 test: lint assets
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: assets
 	$(BIN)/python benchmarks/sim_speed.py

@@ -87,7 +87,7 @@ def test_depth_dreamer_overfits_a_tiny_depth_dataset(windows):
     torch.manual_seed(0)
     s, norm = windows
     b = Batch.from_windows(s.windows(np.arange(0, len(s), len(s) // 4)[:4]), norm)
-    model = build_world_model(WorldModelConfig(kind="dwmp", latent_dim=4, deter_dim=32, hidden=32))
+    model = build_world_model(WorldModelConfig(kind="dwmp", **SMALL))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = None
     for _ in range(150):
