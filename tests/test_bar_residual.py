@@ -236,10 +236,13 @@ def test_train_bar_teacher_survives_a_kill_and_resumes(tmp_path, g1_assets):
     # A new run from this one's checkpoint, on other scenes; a checkpoint of other networks is refused.
     tuned = tmp_path / "tuned"
     fine = [*args[:-1], str(tuned), "--scenes", "mbar", "--iterations", "2", "--init-from", str(out / "last.pt")]
-    done = dwmp(*fine)
+    done = dwmp(*fine, "--std-max", "0.1")  # the taken-over noise (~0.3) capped from the first rollout on
     assert done.returncode == 0, done.stderr
     assert json.loads((tuned / "config.json").read_text())["init_from"] == str(out / "last.pt")
-    assert [json.loads(x)["iteration"] for x in (tuned / "metrics.jsonl").read_text().splitlines()] == [0, 1]
+    rows = [json.loads(x) for x in (tuned / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [0, 1] and all(r["std"] <= 0.1 + 1e-6 for r in rows), rows
+    source = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert source["std"] > 0.2  # the run it came from explored at its own, larger noise
     other = dwmp(*args[:-1], str(tmp_path / "other"), "--hidden", "16", "--init-from", str(out / "last.pt"))
     assert other.returncode == 2 and "not a checkpoint of this residual" in " ".join(other.stderr.split()), other.stderr
     assert not (tmp_path / "other" / "last.pt").exists()

@@ -121,6 +121,12 @@ class BarTrainConfig:
     learning_rate: float = setting(1e-3, "PPO learning rate (adapted to a KL of 0.01).", min=0.0)
     entropy_coef: float = setting(0.0, "PPO entropy bonus (0.005 let the action noise grow and the robot fall more).", min=0.0)
     init_std: float = setting(0.3, "initial action noise (action units).", min=0.0)
+    std_max: float = setting(
+        0.0,
+        "cap on the action noise's std (action units; 0: none). A std of 0.25 is ~0.1 rad on each leg joint every "
+        "20 ms, enough on its own to clip a bar; the cap also holds a network taken over with --init-from (its std parameter is clipped to it).",
+        min=0.0,
+    )
     hidden: tuple[int, ...] = setting((256, 128, 64), "hidden layer sizes of actor and critic.")
     reward: BarRewardConfig = field(default_factory=BarRewardConfig)
     residual: br.BarResidualConfig = field(default_factory=br.BarResidualConfig)
@@ -402,7 +408,12 @@ def runner_config(cfg: BarTrainConfig) -> dict:
             "hidden_dims": list(cfg.hidden),
             "activation": "elu",
             "obs_normalization": True,
-            "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std, "std_type": "scalar"},
+            "distribution_cfg": {
+                "class_name": "GaussianDistribution",
+                "init_std": cfg.init_std,
+                "std_type": "scalar",
+                **({"std_range": (1e-6, cfg.std_max)} if cfg.std_max > 0 else {}),
+            },
         },
         "critic": {"class_name": "MLPModel", "hidden_dims": list(cfg.hidden), "activation": "elu", "obs_normalization": True},
     }
@@ -420,10 +431,24 @@ def export_onnx(runner, path: Path) -> None:
     tmp.replace(path)
 
 
+def _cap_std(runner, cfg: BarTrainConfig) -> None:
+    """Hold the std parameter itself at or below ``std_max``: above it the clamp passes no gradient, so
+    a parameter left there (a network taken over, Adam's momentum) could never come back down."""
+    import torch
+
+    p = getattr(getattr(runner.alg.get_policy(), "distribution", None), "std_param", None)
+    if cfg.std_max > 0 and p is not None:
+        with torch.no_grad():
+            p.clamp_(max=cfg.std_max)
+
+
 def _policy_std(runner) -> float:
+    """The mean std the actor samples with (its parameter clamped to the distribution's range)."""
     dist = getattr(runner.alg.get_policy(), "distribution", None)
     p = getattr(dist, "std_param", None)
-    return float(p.detach().abs().mean()) if p is not None else math.nan
+    if p is None:
+        return math.nan
+    return float(p.detach().clamp(*dist.std_range).mean())
 
 
 def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None, init_from: Path | None = None) -> dict:
@@ -462,6 +487,7 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None, i
             with torch.no_grad():
                 head.weight.mul_(0.01)
                 head.bias.zero_()
+        _cap_std(runner, cfg)
         start = 0 if runner.current_learning_iteration is None else runner.current_learning_iteration + 1
         saved = asdict(cfg)
         if not resume:  # a resumed run keeps the record of where its first iteration came from
@@ -477,6 +503,7 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None, i
         t0 = [time.perf_counter()]
 
         def after_iteration(r, it, loss, stats):
+            _cap_std(r, cfg)
             now = time.perf_counter()
             row = {
                 "iteration": it,
