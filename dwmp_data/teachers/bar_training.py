@@ -431,12 +431,18 @@ def export_onnx(runner, path: Path) -> None:
     tmp.replace(path)
 
 
+def _std_param(runner):
+    """The actor's Gaussian and its scalar std parameter (None for another parametrisation)."""
+    dist = getattr(runner.alg.get_policy(), "distribution", None)
+    return dist, getattr(dist, "std_param", None)
+
+
 def _cap_std(runner, cfg: BarTrainConfig) -> None:
     """Hold the std parameter itself at or below ``std_max``: above it the clamp passes no gradient, so
     a parameter left there (a network taken over, Adam's momentum) could never come back down."""
     import torch
 
-    p = getattr(getattr(runner.alg.get_policy(), "distribution", None), "std_param", None)
+    _, p = _std_param(runner)
     if cfg.std_max > 0 and p is not None:
         with torch.no_grad():
             p.clamp_(max=cfg.std_max)
@@ -444,11 +450,8 @@ def _cap_std(runner, cfg: BarTrainConfig) -> None:
 
 def _policy_std(runner) -> float:
     """The mean std the actor samples with (its parameter clamped to the distribution's range)."""
-    dist = getattr(runner.alg.get_policy(), "distribution", None)
-    p = getattr(dist, "std_param", None)
-    if p is None:
-        return math.nan
-    return float(p.detach().clamp(*dist.std_range).mean())
+    dist, p = _std_param(runner)
+    return math.nan if p is None else float(p.detach().clamp(*dist.std_range).mean())
 
 
 def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None, init_from: Path | None = None) -> dict:
