@@ -6,6 +6,7 @@ success with contacts allowed is beside it, and the contact breakdown says which
 which obstacles. Contact does not end an episode here, so one run gives both rates.
 
     python benchmarks/teacher_eval.py [--episodes 20] [--hard-episodes 10] [--policy teacher+none]
+        [--families bar,mbar,mceilbar]   # a subset: the same scenes per family as in the full run
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import _record
 from cli.policies import make_policy
 from dwmp_data.rollout import contact_summary, evaluate, summarise
 from dwmp_data.sim.env import EnvConfig
-from dwmp_data.sim.scenes import FAMILIES
+from dwmp_data.sim.scenes import FAMILIES, parse_families
 
 #: Beyond the default: (family, difficulty, what it is).
 HARD = [
@@ -37,17 +38,19 @@ def main() -> None:
     ap.add_argument("--hard-episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", default="teacher", help="teacher spec (teacher+none: no bar residual)")
+    ap.add_argument("--families", default=",".join(FAMILIES), help="comma-separated families (and their harder cells)")
     _record.add_results_arg(ap, "teacher_eval")
     args = ap.parse_args()
     clock = _record.start()
     teacher, cfg = make_policy(args.policy), EnvConfig()
+    families = parse_families(args.families)
     rows = []
     for split in ("seen", "unseen"):
-        res = evaluate(teacher, list(FAMILIES), split, args.episodes, args.seed, 0.0, cfg)
+        res = evaluate(teacher, families, split, args.episodes, args.seed, 0.0, cfg)
         touched = contact_summary(res)
         for fam, s in summarise(res).items():
             rows.append({"family": fam, "split": split, "difficulty": 0.0, "what": "default", **s, "contacts": touched[fam]})
-    for fam, diff, what in HARD:
+    for fam, diff, what in (h for h in HARD if h[0] in families):
         res = evaluate(teacher, [fam], "seen", args.hard_episodes, args.seed, diff, cfg)
         s = summarise(res)[fam]
         rows.append(
