@@ -22,6 +22,10 @@ TRAIN = Group(
 )
 
 
+#: Settings a --resume may change: how long and on how many processes, not what is trained.
+RESUMABLE = ("iterations", "workers")
+
+
 def _with_defaults(saved: dict, defaults: dict) -> dict:
     """``saved`` with the settings it lacks (nested ones too) at their ``defaults``."""
     out = dict(defaults)
@@ -41,12 +45,18 @@ def train_bar_teacher_command(
         "--out",
         help="Run directory: last.pt, model_N.pt, residual.onnx (use it with --policy teacher+OUT/residual.onnx), metrics.jsonl.",
     ),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt (same settings)."),
+    resume: bool = typer.Option(
+        False,
+        "--resume",
+        help="Continue the run in --out from last.pt: the same settings, except --iterations (the new total) and "
+        "--workers (how the environments are spread over processes does not change what they compute).",
+    ),
     init_from: Path | None = typer.Option(
         None,
         "--init-from",
         help="Start a new run from another run's checkpoint (its last.pt or a model_N.pt): networks, optimiser and "
-        "curriculum level, with this run's settings (e.g. other --scenes); iterations count from 0 again.",
+        "curriculum level (held within this run's --d-start..--d-final), with this run's settings (e.g. other --scenes); "
+        "iterations count from 0 again.",
     ),
 ) -> None:
     """Train the teacher's bar-crossing residual with PPO (rsl-rl-lib) in the project's MuJoCo world:
@@ -67,7 +77,7 @@ def train_bar_teacher_command(
         # Settings a run's config.json predates ran at their defaults.
         before = _with_defaults(json.loads(saved.read_text()), json.loads(json.dumps(dataclasses.asdict(BarTrainConfig()))))
         now = json.loads(json.dumps(dataclasses.asdict(cfg)))
-        changed = sorted(k for k in now if k != "iterations" and before.get(k) != now[k])
+        changed = sorted(k for k in now if k not in RESUMABLE and before.get(k) != now[k])
         if changed:
             raise UsageError(f"--resume with other settings than {saved}: {', '.join(changed)}")
     elif not resume and (out_dir / "last.pt").exists():

@@ -236,17 +236,44 @@ def test_train_bar_teacher_survives_a_kill_and_resumes(tmp_path, g1_assets):
     # A new run from this one's checkpoint, on other scenes; a checkpoint of other networks is refused.
     tuned = tmp_path / "tuned"
     fine = [*args[:-1], str(tuned), "--scenes", "mbar", "--iterations", "2", "--init-from", str(out / "last.pt")]
-    done = dwmp(*fine, "--std-max", "0.1")  # the taken-over noise (~0.3) capped from the first rollout on
+    # The taken-over noise (~0.3) capped from the first rollout on, its level (0) raised to this run's first.
+    done = dwmp(*fine, "--std-max", "0.1", "--d-start", "0.2")
     assert done.returncode == 0, done.stderr
     assert json.loads((tuned / "config.json").read_text())["init_from"] == str(out / "last.pt")
     rows = [json.loads(x) for x in (tuned / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [0, 1] and all(r["std"] <= 0.1 + 1e-6 for r in rows), rows
+    assert all(r["d_max"] == pytest.approx(0.2) for r in rows), rows
     source = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
     assert source["std"] > 0.2  # the run it came from explored at its own, larger noise
     other = dwmp(*args[:-1], str(tmp_path / "other"), "--hidden", "16", "--init-from", str(out / "last.pt"))
     assert other.returncode == 2 and "not a checkpoint of this residual" in " ".join(other.stderr.split()), other.stderr
     assert not (tmp_path / "other" / "last.pt").exists()
     assert dwmp(*fine, "--resume").returncode == 2
+
+
+def test_the_number_of_worker_processes_does_not_change_what_is_trained(tmp_path, g1_assets):
+    """--workers spreads the same environments over processes: the same metrics and networks, so a
+    --resume may change it (a run started on two cores continues on one while another job runs)."""
+    import torch
+
+    def run(name, workers, iterations, *extra):
+        out = tmp_path / name
+        args = ("train-bar-teacher", "--envs", "4", "--steps-per-env", "8", "--save-every", "1", "--out", str(out))
+        res = dwmp(*args, "--workers", str(workers), "--iterations", str(iterations), *extra)
+        assert res.returncode == 0, res.stderr
+        rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows], torch.load(out / "last.pt", weights_only=False)
+
+    one, ck1 = run("one", 1, 2)
+    two, ck2 = run("two", 2, 2)
+    assert one == two and len(one) == 2
+    for k, v in ck1["actor_state_dict"].items():
+        assert torch.equal(v, ck2["actor_state_dict"][k]), k
+    resumed, _ = run("two", 1, 3, "--resume")  # started on two processes, continued on one
+    assert resumed[:2] == two and len(resumed) == 3
+    too_many = dwmp("train-bar-teacher", "--envs", "2", "--workers", "3", "--out", str(tmp_path / "x"))
+    assert too_many.returncode == 2 and "--workers 3 is more than --envs 2" in too_many.stderr
+    assert not (tmp_path / "x").exists()
 
 
 def test_the_residual_acts_only_in_the_bar_zone(g1_assets):

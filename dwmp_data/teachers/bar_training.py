@@ -93,7 +93,11 @@ class BarRewardConfig:
 @dataclass(frozen=True)
 class BarTrainConfig:
     envs: int = setting(64, "environments stepped in lockstep (split over --workers processes).", min=1)
-    workers: int = setting(2, "environment processes (one per core is best).", min=1)
+    workers: int = setting(
+        2,
+        "environment processes (one per core is best; what is trained does not depend on it, so --resume may change it).",
+        min=1,
+    )
     steps_per_env: int = setting(24, "steps per environment per PPO iteration.", min=1)
     iterations: int = setting(1500, "PPO iterations in all (a resumed run continues to this).", min=1)
     seed: int = setting(0, "seeds the scenes, the environments and the networks.", min=0)
@@ -134,6 +138,10 @@ class BarTrainConfig:
 
     def __post_init__(self):
         check_settings(self)
+        if self.workers > self.envs:
+            raise UsageError(
+                f"--workers {self.workers} is more than --envs {self.envs}: each worker process needs an environment"
+            )
         without = [f for f in parse_families(self.scenes) if "bar" not in FAMILY_COMPONENTS[f]]
         if without:
             raise UsageError(f"the bar residual trains only in scenes with a bar; {', '.join(without)} has none")
@@ -459,8 +467,9 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None, i
     ``metrics.jsonl`` (one line per iteration), ``residual.onnx`` (the last actor) and
     ``residual_<it>.onnx`` (each saved actor: the exploration levels of a teacher still in training,
     ``--policy teacher+OUT/residual_00100.onnx``). ``init_from``, another run's checkpoint, starts a
-    new run from its networks, optimiser and curriculum level (fine-tuning on other scenes or
-    rewards); its iteration count starts again at 0."""
+    new run from its networks, optimiser and curriculum level (held within this run's
+    ``d_start..d_final``; fine-tuning on other scenes, rewards or levels); its iteration count starts
+    again at 0."""
     import torch
     from rsl_rl.runners import OnPolicyRunner
 
@@ -482,7 +491,8 @@ def train(cfg: BarTrainConfig, out: Path, resume: bool = False, progress=None, i
             except (RuntimeError, KeyError, OSError, EOFError, pickle.UnpicklingError) as e:
                 why = "its layer shapes differ (--hidden?)" if "size mismatch" in str(e) else type(e).__name__
                 raise UsageError(f"--init-from {init_from}: not a checkpoint of this residual's networks: {why}") from None
-            env.d_max = infos.get("d_max", env.d_max)
+            # The taken-over level within this run's own curriculum (e.g. --d-final 0: the default bar only).
+            env.d_max = float(np.clip(infos.get("d_max", env.d_max), cfg.d_start, cfg.d_final))
         else:  # a residual starts as no change: the walking policy alone, exploring around it
             import torch
 
