@@ -173,7 +173,8 @@ class RolloutOptions:
     policy: str = setting(
         "teacher",
         f"Policy spec: 'teacher' or 'teacher:<walking policy>' ({' | '.join(sorted(POLICIES))}), with its default bar residual (none yet); '+bar_wip' the shipped one in training, "
-        "'+none' for the walking policy alone at bars, '+FILE.onnx' for a residual of `dwmp train-bar-teacher` (e.g. an earlier checkpoint).",
+        "'+none' for the walking policy alone at bars, '+FILE.onnx' for a residual of `dwmp train-bar-teacher` (e.g. an earlier checkpoint); "
+        "a final '+search' searches over the residual's actions with the simulator near a bar (teacher+bar_wip+search: slower, cleaner).",
     )
     scenes: str = setting(",".join(FAMILIES), "Comma-separated obstacle families (collect visits them round-robin).")
     split: str = setting("seen", "Scene split: seen | unseen (held-out layouts).")

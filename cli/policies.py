@@ -1,9 +1,10 @@
 """Resolve a ``--policy`` spec to a picklable factory of :class:`dwmp_data.policy.Policy`.
 
 One registry for ``dwmp eval`` and ``dwmp collect``:
-- ``teacher[:<walking policy>][+<bar residual>]`` — the privileged teacher (``fastsac`` by default,
+- ``teacher[:<walking policy>][+<bar residual>][+search]`` — the privileged teacher (``fastsac`` by default,
   or ``ppo``), with its bar-crossing residual (its default, ``BAR_RESIDUALS``; ``+bar_wip`` a shipped one; ``+none`` for the walking
-  policy alone at bars, ``+runs/X/residual.onnx`` for one of ``dwmp train-bar-teacher``);
+  policy alone at bars, ``+runs/X/residual.onnx`` for one of ``dwmp train-bar-teacher``); ``+search`` near a bar
+  searches over the residual's actions with the simulator (``bar_search``);
 - ``student:<RUN_DIR>[@last]`` — a ``dwmp finetune-student`` run (its best checkpoint, or the last).
 
 A factory (not an instance) because collection builds the policy inside each worker process.
@@ -19,16 +20,23 @@ from dwmp_data.assets import POLICIES
 from dwmp_data.errors import MissingError, UsageError
 from dwmp_data.policy import Policy
 from dwmp_data.teachers.bar_residual import RESIDUAL_DIR, residual_path
+from dwmp_data.teachers.bar_search import BarSearchConfig
 from dwmp_data.teachers.exploration import parse_levels
 from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig, default_bar_residual
 
 POLICY_KINDS = ("teacher", "student")
+SEARCH = "search"  # the teacher's search over its residual's actions (dwmp_data.teachers.bar_search)
 DEFAULT_WALKING = "fastsac"
 
 
 def teacher_config_of(spec: str) -> TeacherConfig:
-    """The teacher of a ``teacher[:<walking policy>][+<bar residual>]`` spec."""
-    head, plus, residual = spec.partition("+")
+    """The teacher of a ``teacher[:<walking policy>][+<bar residual>][+search]`` spec."""
+    head, *rest = spec.split("+")
+    search = bool(rest) and rest[-1] == SEARCH
+    rest = rest[:-1] if search else rest
+    if len(rest) > 1:
+        raise UsageError(f"{spec!r}: one bar residual at most, then optionally '+{SEARCH}'")
+    plus, residual = bool(rest), (rest[0] if rest else "")
     kind, _, arg = head.partition(":")
     if kind != "teacher":
         raise UsageError(f"expected a teacher spec ('teacher', 'teacher:<walking policy>', 'teacher+none'), got {spec!r}")
@@ -48,7 +56,7 @@ def teacher_config_of(spec: str) -> TeacherConfig:
             raise MissingError(
                 f"{spec!r}: no bar residual {residual_path(bar)} ({known}; train one with `dwmp train-bar-teacher`)"
             )
-    return TeacherConfig(walking_policy=walking, bar_residual=bar)
+    return TeacherConfig(walking_policy=walking, bar_residual=bar, bar_search=BarSearchConfig() if search else None)
 
 
 def _student(run: str, which: str) -> Policy:

@@ -103,6 +103,33 @@ class G1ObstacleEnv:
         self._dist = self._planar_dist()
         return self._observe()
 
+    def restore(self, obs: Observation) -> Observation:
+        """Put the world in the state ``obs`` describes (after a ``reset`` to its scene): base pose
+        and velocity, joints, the last targets as the actuators' controls, the gait clock, the step
+        count; the contact count starts again. For planning from any observation (the bar search):
+        the values are the observation's float32 ones and the solver starts cold, so the steps that
+        follow match the original world's closely, not bit for bit."""
+        assert self.scene is not None and obs.scene == self.scene, "reset to the observation's scene first"
+        d, idx = self.d, self.idx
+        mujoco.mj_resetData(self.m, d)
+        d.qpos[0:3] = PRIVILEGED.get(obs.privileged, "base_pos_w")
+        quat = PRIVILEGED.get(obs.privileged, "base_quat_w").astype(np.float64)
+        d.qpos[3:7] = quat / np.linalg.norm(quat)
+        d.qpos[idx.qpos_adr] = STATE.get(obs.state, "joint_pos")
+        d.qvel[0:3] = self.base_rotation() @ STATE.get(obs.state, "lin_vel_b")
+        d.qvel[3:6] = STATE.get(obs.state, "ang_vel_b")  # the free joint's angular velocity is in the body frame
+        d.qvel[idx.qvel_adr] = STATE.get(obs.state, "joint_vel")
+        self.prev_action = STATE.get(obs.state, "prev_action").astype(np.float32)
+        d.ctrl[:] = self.prev_action
+        mujoco.mj_forward(self.m, d)
+        clock = STATE.get(obs.state, "gait_clock")
+        self.gait_phase = np.arctan2(clock[0:2], clock[2:4])
+        self.step_count = int(round(obs.t * CONTROL_HZ))
+        self.contact_steps = 0
+        self._contacts = ContactLog(self.m, self.idx.obstacle_geoms, self.scene.obstacle_names())
+        self._dist = self._planar_dist()
+        return self._observe()
+
     # ---------------------------------------------------------------- step
     def step(self, action: np.ndarray, gait_phase: np.ndarray | None = None):
         """Apply joint targets for one 20 ms control step.

@@ -9,15 +9,18 @@ gives the unperturbed expert action for any state, whoever acted (DAgger).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from dwmp_data.errors import UsageError
 from dwmp_data.sim.env import Observation, yaw_of
 from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, PRIVILEGED, STATE
 from dwmp_data.teachers import bar_residual as br
+from dwmp_data.teachers.bar_search import BarSearch, BarSearchConfig
 from dwmp_data.teachers.exploration import LEVELS, Explorer
 from dwmp_data.teachers.planner import DirectionField, PlannerConfig, _wrap
 from dwmp_data.teachers.walking import CROUCH, DEEP_CROUCH, TUCKED, UPRIGHT, WalkingController
@@ -61,6 +64,13 @@ class TeacherConfig:
     residual: br.BarResidualConfig = field(default_factory=br.BarResidualConfig)
     #: Per step, how much of the residual's offset stays once the bar is behind (a smooth hand-back).
     residual_decay: float = 0.9
+    #: Search over the residual's actions with the simulator (:mod:`bar_search`), or None: the
+    #: residual's own action. Needs a ``bar_residual``.
+    bar_search: BarSearchConfig | None = None
+
+    def __post_init__(self):
+        if self.bar_search is not None and not self.bar_residual:
+            raise UsageError("the bar search perturbs a bar residual's actions: name one (e.g. teacher+bar_wip+search)")
 
 
 class PrivilegedTeacher:
@@ -68,8 +78,10 @@ class PrivilegedTeacher:
         self.cfg = cfg
         self.levels = exploration_levels
         self.walker = WalkingController(cfg.walking_policy, ramp_s=cfg.ramp_s)
-        self.policy_id = f"teacher/{cfg.walking_policy}" + (
-            f"+{br.residual_path(cfg.bar_residual).stem}" if cfg.bar_residual else ""
+        self.policy_id = (
+            f"teacher/{cfg.walking_policy}"
+            + (f"+{br.residual_path(cfg.bar_residual).stem}" if cfg.bar_residual else "")
+            + ("+search" if cfg.bar_search else "")
         )
         self.field: DirectionField | None = None
         self.explorer: Explorer | None = None
@@ -78,6 +90,7 @@ class PrivilegedTeacher:
         self.residual = br.ResidualPolicy(cfg.bar_residual) if cfg.bar_residual else None
         self._soles: br.SoleKinematics | None = None
         self.prev_residual = np.zeros(br.ACTION.size)
+        self.search = BarSearch(cfg, cfg.bar_search) if cfg.bar_search else None
 
     def reset(self, scene: SceneRecord, seed: int) -> None:
         self.walker.reset()
@@ -87,6 +100,25 @@ class PrivilegedTeacher:
         self.explorer = Explorer(level, seed)
         self.mode = "upright"
         self.prev_residual = np.zeros(br.ACTION.size)
+        if self.search is not None:
+            self.search.reset(scene, seed)
+
+    def controller_state(self) -> dict:
+        """What the next actions depend on besides the observation (walking controller, residual,
+        exploration): a copy, for :meth:`load_controller_state` on another teacher of the scene."""
+        return {
+            "walker": self.walker.controller_state(),
+            "mode": self.mode,
+            "last_command": self.last_command.copy(),
+            "prev_residual": self.prev_residual.copy(),
+            "explorer": copy.deepcopy(self.explorer),
+        }
+
+    def load_controller_state(self, state: dict) -> None:
+        self.walker.load_controller_state(state["walker"])
+        self.mode = state["mode"]
+        self.last_command, self.prev_residual = state["last_command"].copy(), state["prev_residual"].copy()
+        self.explorer = copy.deepcopy(state["explorer"])
 
     @property
     def exploration(self) -> int:
@@ -144,8 +176,12 @@ class PrivilegedTeacher:
             w.extra = w.extra * self.cfg.residual_decay
             w.clock_gain = 1.0
             self.prev_residual = np.zeros(br.ACTION.size)
+            if self.search is not None:
+                self.search.drop()
             return cmd
         a = residual if residual is not None else self.residual(self.residual_input(obs, bar))
+        if residual is None and self.search is not None:
+            a = a + self.search.offset(obs, self, bar)
         eff = br.effect(a, self.cfg.residual)
         self.prev_residual = np.clip(np.asarray(a, float), -self.cfg.residual.clip, self.cfg.residual.clip)
         w.extra, w.clock_gain = eff.offset, eff.clock_gain

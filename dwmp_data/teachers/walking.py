@@ -96,6 +96,10 @@ def rot_y(angle: float) -> np.ndarray:
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
+def _copied(v):
+    return v.copy() if isinstance(v, np.ndarray) else v
+
+
 class WalkingController:
     """Velocity command + posture in, 29 joint targets out, with the policy's gait clock."""
 
@@ -119,6 +123,18 @@ class WalkingController:
         self.posture = UPRIGHT
         self.extra = np.zeros(NUM_JOINTS)  # a residual's consistent offset (bar_residual), on top of the posture's
         self.clock_gain = 1.0  # a residual's change of the clock's rate
+
+    #: What the next outputs depend on besides the state and command (copied by controller_state).
+    _STATE = ("phase", "standing", "raw_action", "offset", "lean", "posture", "_step", "_lean_step", "extra", "clock_gain")
+
+    def controller_state(self) -> dict:
+        """A copy of the history and posture ramp, for :meth:`load_controller_state` (planning).
+        Postures are kept, not copied: :meth:`set_posture` tells them apart by identity."""
+        return {k: _copied(getattr(self, k)) for k in self._STATE if hasattr(self, k)}
+
+    def load_controller_state(self, state: dict) -> None:
+        for k, v in state.items():
+            setattr(self, k, _copied(v))
 
     def set_posture(self, posture: Posture) -> None:
         """Switch posture; the offsets move linearly to the new pose over ``ramp_s``."""

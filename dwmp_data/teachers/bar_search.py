@@ -1,0 +1,137 @@
+"""Search over the bar residual's actions with the simulator as the model (issue 12).
+
+The PPO residual (:mod:`bar_residual`) crosses a bar cleanly in about half the scenes: its mean
+action is close to a crossing, not at one, and what follows the bar (a slit, a ceiling) it meets at
+speed. The privileged teacher also knows the world exactly, so near a bar it can *try*: every
+``replan`` control steps it puts a planning copy of the world in the state the observation
+describes (:meth:`G1ObstacleEnv.restore`), simulates ``candidates`` futures of up to ``horizon``
+steps (the residual's mean, then the mean plus Gaussian noise of the residual's training spread),
+through the bar and ``tail`` metres past the residual's hand-back, and carries out the first
+``replan`` steps of the best: the first without an obstacle contact or a fall, else the one that
+touches latest and falls never. Sampling-based model-predictive control over the residual's own
+exploration, as its training rollouts explored; it acts from any state (a DAgger label included).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from dwmp_data.settings import check_settings, setting
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv, Observation
+from dwmp_data.sim.scenes import Component, SceneRecord
+from dwmp_data.spec import PRIVILEGED
+from dwmp_data.teachers import bar_residual as br
+
+
+@dataclass(frozen=True)
+class BarSearchConfig:
+    candidates: int = setting(8, "futures simulated per search (the first: the residual's mean action).", min=1)
+    horizon: int = setting(200, "control steps a future is simulated for at most.", min=1)
+    replan: int = setting(10, "control steps of the chosen future carried out before the next search.", min=1)
+    sigma: float = setting(0.25, "std of the noise on the residual's action in the other futures (its training noise).", min=0)
+    tail: float = setting(2.0, "m past the residual's hand-back a future is simulated to (what follows the bar counts).", min=0)
+    seed: int = setting(0, "seeds the futures' noise (with the episode's seed).", min=0)
+
+    def __post_init__(self):
+        check_settings(self)
+
+
+#: A future's score: a fall costs most, then a contact (less the later it comes), then progress counts.
+FALL_COST, CONTACT_COST, LATE_CONTACT, PROGRESS = 100.0, 50.0, 0.1, 2.0
+
+
+class _Replay:
+    """The planning teacher's stand-in for a search: one future's noise, step by step."""
+
+    def __init__(self, noise: np.ndarray):
+        self.noise, self.k = noise, 0
+
+    def offset(self, obs, teacher, bar) -> np.ndarray:
+        e = self.noise[min(self.k, len(self.noise) - 1)]
+        self.k += 1
+        return e
+
+    def drop(self) -> None:
+        pass  # the future ends where it ends
+
+
+class BarSearch:
+    """Near a bar, the noise to add to the residual's action this step (see the module docstring)."""
+
+    def __init__(self, teacher_cfg, cfg: BarSearchConfig = BarSearchConfig()):
+        from dwmp_data.teachers.teacher import PrivilegedTeacher
+
+        self.cfg = cfg
+        env_cfg = EnvConfig(render_depth=False, contact_terminates=False, walking_policy=teacher_cfg.walking_policy)
+        self.world = G1ObstacleEnv(env_cfg)
+        self.model = PrivilegedTeacher(dataclasses.replace(teacher_cfg, bar_search=None))
+        self.searches = 0
+        self.futures = 0
+        self.plan: np.ndarray | None = None
+
+    def reset(self, scene: SceneRecord, seed: int) -> None:
+        self.world.reset(scene, seed)
+        self.model.reset(scene, seed)
+        self.rng = np.random.default_rng([seed, self.cfg.seed, 6007])
+        self.plan, self.used, self.bar = None, 0, None
+
+    def drop(self) -> None:
+        """Out of every bar's zone: the next zone starts with a fresh search."""
+        self.plan = None
+
+    def offset(self, obs: Observation, teacher, bar: Component) -> np.ndarray:
+        """The noise on the residual's action for this step; ``teacher`` (the one acting, its
+        controller state is copied into the futures) is at ``obs``, in ``bar``'s zone."""
+        if self.plan is None or self.used >= min(self.cfg.replan, len(self.plan)) or bar is not self.bar:
+            self.plan, self.used, self.bar = self._search(obs, teacher, bar), 0, bar
+        e = self.plan[self.used]
+        self.used += 1
+        return e
+
+    def _search(self, obs: Observation, teacher, bar: Component) -> np.ndarray:
+        c = self.cfg
+        state = teacher.controller_state()
+        best = None
+        for k in range(c.candidates):
+            noise = np.zeros((c.horizon, br.ACTION.size))
+            if k:
+                noise = self.rng.normal(0.0, c.sigma, noise.shape)
+            score, clean = self._simulate(obs, state, noise, bar)
+            self.futures += 1
+            if best is None or score > best[0]:
+                best = (score, noise)
+            if clean:
+                break  # the first future without contact or fall: the least change from the residual
+        self.searches += 1
+        return best[1]
+
+    def _simulate(self, obs: Observation, state: dict, noise: np.ndarray, bar: Component) -> tuple[float, bool]:
+        """(score, clean) of one future: the residual's mean plus ``noise`` while a bar is near."""
+        w, m = self.world, self.model
+        sim = w.restore(obs)
+        m.load_controller_state(state)
+        m.search = _Replay(noise)
+        first_contact, fell, s = None, False, br.bar_frame(bar, PRIVILEGED.get(obs.privileged, "base_pos_w"))[0]
+        end = m.cfg.residual.after + self.cfg.tail
+        try:
+            for k in range(len(noise)):
+                sim, _, _, _, info = w.step(m.act(sim), m.gait_phase)
+                if info.contact and first_contact is None:
+                    first_contact = k
+                if info.outcome == "fall":
+                    fell = True
+                    break
+                s = br.bar_frame(bar, PRIVILEGED.get(sim.privileged, "base_pos_w"))[0]
+                if info.outcome == "success" or s > end:
+                    break
+        finally:
+            m.search = None
+        score = PROGRESS * s
+        if fell:
+            score -= FALL_COST
+        if first_contact is not None:
+            score -= CONTACT_COST + LATE_CONTACT * (len(noise) - first_contact)
+        return score, first_contact is None and not fell

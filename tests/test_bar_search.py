@@ -1,0 +1,112 @@
+"""The teacher's search over its bar residual's actions (issue 12): the planning world, the
+controller copies it relies on, and the closed loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cli.policies import teacher_config_of
+from dwmp_data.errors import UsageError
+from dwmp_data.rollout import run_episode
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.sim.scenes import make_scene
+from dwmp_data.spec import PRIVILEGED, STATE
+from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
+
+NO_DEPTH = EnvConfig(render_depth=False)
+
+
+def test_a_world_restored_from_an_observation_steps_like_the_original(g1_assets):
+    scene = make_scene("bar", "seen", 4)
+    env, twin = G1ObstacleEnv(NO_DEPTH), G1ObstacleEnv(NO_DEPTH)
+    teacher = PrivilegedTeacher()
+    obs = env.reset(scene, 4)
+    teacher.reset(scene, 4)
+    twin.reset(scene, 4)
+    for _ in range(60):  # walking, mid-stride
+        obs, *_ = env.step(teacher.act(obs), teacher.gait_phase)
+    back = twin.restore(obs)
+    np.testing.assert_allclose(back.state, obs.state, atol=1e-6)
+    np.testing.assert_allclose(back.privileged, obs.privileged, atol=1e-6)
+    assert back.t == obs.t
+    for _ in range(10):  # the same targets from the restored state: the same motion, within float32
+        q = teacher.act(obs)
+        obs, *_ = env.step(q, teacher.gait_phase)
+        back, *_ = twin.step(q, teacher.gait_phase)
+    pos = PRIVILEGED.get(obs.privileged, "base_pos_w")
+    assert np.abs(PRIVILEGED.get(back.privileged, "base_pos_w") - pos).max() < 1e-3
+    assert np.abs(STATE.get(back.state, "joint_pos") - STATE.get(obs.state, "joint_pos")).max() < 1e-2
+    with pytest.raises(AssertionError, match="scene"):
+        twin.reset(make_scene("ceil", "seen", 0))
+        twin.restore(obs)
+
+
+def test_a_teacher_given_anothers_controller_state_acts_like_it(g1_assets):
+    scene = make_scene("mceilbar", "seen", 1)  # a ceiling first: a posture ramping in
+    env = G1ObstacleEnv(NO_DEPTH)
+    cfg = teacher_config_of("teacher+bar_wip")
+    a, b = PrivilegedTeacher(cfg), PrivilegedTeacher(cfg)
+    obs = env.reset(scene, 1)
+    a.reset(scene, 1)
+    b.reset(scene, 1)
+    for _ in range(120):
+        obs, *_ = env.step(a.act(obs), a.gait_phase)
+    b.load_controller_state(a.controller_state())
+    for _ in range(30):
+        qa, qb = a.act(obs), b.act(obs)
+        np.testing.assert_array_equal(qa, qb)
+        obs, *_ = env.step(qa, a.gait_phase)
+
+
+def test_the_search_crosses_cleanly_where_the_residual_alone_touches(g1_assets):
+    """Bar seen scene 4: the residual alone touches the bar; the search finds a clean crossing.
+    Away from bars the searching teacher is the residual teacher, step for step."""
+    env = G1ObstacleEnv(NO_DEPTH)
+    alone = PrivilegedTeacher(teacher_config_of("teacher+bar_wip"))
+    searching = PrivilegedTeacher(teacher_config_of("teacher+bar_wip+search"))
+    assert searching.policy_id == "teacher/fastsac+bar_wip+search"
+    scene = make_scene("bar", "seen", 4)
+    before = run_episode(env, alone, scene, 4)
+    after = run_episode(env, searching, scene, 4)
+    assert before.outcome == "success" and before.contact_steps > 0
+    assert after.outcome == "success" and after.contact_steps == 0
+    assert searching.search.searches >= 2 and searching.search.futures > searching.search.searches
+
+    ceil = make_scene("ceil", "seen", 0)
+    steps = {}
+    for name, t in (("alone", alone), ("searching", searching)):
+        steps[name] = []
+        run_episode(env, t, ceil, 0, on_step=lambda o, a, r, i, into=steps[name]: into.append(a))
+    np.testing.assert_array_equal(steps["alone"], steps["searching"])
+
+
+def test_the_searching_teacher_labels_a_students_states(g1_assets):
+    """DAgger: the label of a state someone else reached, from the search too, with no effect on
+    the world that is being labelled."""
+    scene = make_scene("bar", "seen", 4)
+    env = G1ObstacleEnv(NO_DEPTH)
+    actor, labeller = (
+        PrivilegedTeacher(teacher_config_of("teacher+bar_wip")),
+        PrivilegedTeacher(teacher_config_of("teacher+bar_wip+search")),
+    )
+    obs = env.reset(scene, 4)
+    actor.reset(scene, 4)
+    labeller.reset(scene, 4)
+    for _ in range(80):
+        label = labeller.label(obs)
+        assert label.shape == (29,) and np.isfinite(label).all()
+        obs, *_ = env.step(actor.act(obs), actor.gait_phase)
+    assert labeller.search.searches > 0
+
+
+def test_search_specs():
+    cfg = teacher_config_of("teacher+bar_wip+search")
+    assert cfg.bar_residual == "bar_wip" and cfg.bar_search is not None
+    assert teacher_config_of("teacher+bar_wip").bar_search is None
+    with pytest.raises(UsageError, match="name one"):
+        teacher_config_of("teacher+search")  # no residual to search around
+    with pytest.raises(UsageError, match="one bar residual"):
+        teacher_config_of("teacher+bar_wip+bar_wip+search")
+    with pytest.raises(UsageError, match="name one"):
+        TeacherConfig(bar_search=teacher_config_of("teacher+bar_wip+search").bar_search)
