@@ -22,7 +22,7 @@ import numpy as np
 from dwmp_data.sim.contacts import ContactEvent, ContactLog
 from dwmp_data.sim.depth import DepthCamera, DepthConfig, apply_noise
 from dwmp_data.sim.rewards import RewardConfig, task_reward
-from dwmp_data.sim.robot import ModelIndex, build_model, build_world_model, reset_data
+from dwmp_data.sim.robot import ModelIndex, build_model, build_world_model, reset_data, set_pose
 from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, CONTROL_HZ, DECIMATION, PRIVILEGED, STATE, TARGET
 
@@ -112,10 +112,8 @@ class G1ObstacleEnv:
         assert self.scene is not None and obs.scene == self.scene, "reset to the observation's scene first"
         d, idx = self.d, self.idx
         mujoco.mj_resetData(self.m, d)
-        d.qpos[0:3] = PRIVILEGED.get(obs.privileged, "base_pos_w")
-        quat = PRIVILEGED.get(obs.privileged, "base_quat_w").astype(np.float64)
-        d.qpos[3:7] = quat / np.linalg.norm(quat)
-        d.qpos[idx.qpos_adr] = STATE.get(obs.state, "joint_pos")
+        set_pose(d, idx, obs.state, obs.privileged)
+        d.qpos[3:7] /= np.linalg.norm(d.qpos[3:7])  # a float32 quaternion, made unit again
         d.qvel[0:3] = self.base_rotation() @ STATE.get(obs.state, "lin_vel_b")
         d.qvel[3:6] = STATE.get(obs.state, "ang_vel_b")  # the free joint's angular velocity is in the body frame
         d.qvel[idx.qvel_adr] = STATE.get(obs.state, "joint_vel")

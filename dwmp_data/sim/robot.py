@@ -23,7 +23,7 @@ import numpy as np
 
 from dwmp_data import assets
 from dwmp_data.sim.scenes import SceneRecord
-from dwmp_data.spec import DEFAULT_JOINT_POS, EFFORT_LIMITS, JOINT_NAMES, NUM_JOINTS, PHYSICS_DT
+from dwmp_data.spec import DEFAULT_JOINT_POS, EFFORT_LIMITS, JOINT_NAMES, NUM_JOINTS, PHYSICS_DT, PRIVILEGED, STATE
 
 WORLD_GROUP = 0
 OBSTACLE_PREFIX = "obstacle/"
@@ -204,6 +204,14 @@ def reset_data(m: mujoco.MjModel, d: mujoco.MjData, idx: ModelIndex, joint_pos: 
     lowest = min(d.geom_xpos[i][2] - m.geom_size[i][0] for i in feet)
     d.qpos[2] -= lowest
     mujoco.mj_forward(m, d)
+
+
+def set_pose(d: mujoco.MjData, idx: ModelIndex, state: np.ndarray, privileged: np.ndarray) -> None:
+    """The robot's pose (base position and orientation, joint angles) from an observation's state and
+    privileged vectors; velocities and controls are left as they are."""
+    d.qpos[0:3] = PRIVILEGED.get(privileged, "base_pos_w")
+    d.qpos[3:7] = PRIVILEGED.get(privileged, "base_quat_w")
+    d.qpos[idx.qpos_adr] = STATE.get(state, "joint_pos")
 
 
 @dataclass(frozen=True)

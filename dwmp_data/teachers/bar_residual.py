@@ -29,7 +29,7 @@ import numpy as np
 from dwmp_data.errors import MissingError
 from dwmp_data.settings import setting
 from dwmp_data.sim.env import yaw_of
-from dwmp_data.sim.robot import ModelIndex, build_model
+from dwmp_data.sim.robot import ModelIndex, build_model, set_pose
 from dwmp_data.sim.scenes import Component, SceneRecord
 from dwmp_data.spec import JOINT_NAMES, PRIVILEGED, STATE, Block, Layout
 
@@ -148,9 +148,7 @@ class SoleKinematics:
 
     def __call__(self, state: np.ndarray, privileged: np.ndarray) -> np.ndarray:
         """(2 feet, 2 ends, xyz): the rear and front end of each sole capsule's axis."""
-        self.d.qpos[0:3] = PRIVILEGED.get(privileged, "base_pos_w")
-        self.d.qpos[3:7] = PRIVILEGED.get(privileged, "base_quat_w")
-        self.d.qpos[self.idx.qpos_adr] = STATE.get(state, "joint_pos")
+        set_pose(self.d, self.idx, state, privileged)
         mujoco.mj_kinematics(self.m, self.d)
         out = np.empty((2, 2, 3))
         for k, g in enumerate(self.geoms):

@@ -52,9 +52,8 @@ class _Replay:
         self.noise, self.k = noise, 0
 
     def offset(self, obs, teacher, bar) -> np.ndarray:
-        e = self.noise[min(self.k, len(self.noise) - 1)]
         self.k += 1
-        return e
+        return self.noise[self.k - 1]
 
     def drop(self) -> None:
         pass  # the future ends where it ends
