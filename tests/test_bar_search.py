@@ -3,6 +3,8 @@ controller copies it relies on, and the closed loop."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,8 @@ from dwmp_data.rollout import run_episode
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import make_scene
 from dwmp_data.spec import PRIVILEGED, STATE
+from dwmp_data.teachers.bar_residual import ACTION
+from dwmp_data.teachers.bar_search import CONTACT_COST
 from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
 
 NO_DEPTH = EnvConfig(render_depth=False)
@@ -79,6 +83,42 @@ def test_the_search_crosses_cleanly_where_the_residual_alone_touches(g1_assets):
         steps[name] = []
         run_episode(env, t, ceil, 0, on_step=lambda o, a, r, i, into=steps[name]: into.append(a))
     np.testing.assert_array_equal(steps["alone"], steps["searching"])
+
+
+def _at_first_search(**search):
+    """A searching teacher (search settings overridden) in bar seen scene 4, right after its first search."""
+    scene = make_scene("bar", "seen", 4)
+    env = G1ObstacleEnv(NO_DEPTH)
+    cfg = teacher_config_of("teacher+bar_wip+search")
+    teacher = PrivilegedTeacher(dataclasses.replace(cfg, bar_search=dataclasses.replace(cfg.bar_search, **search)))
+    obs = env.reset(scene, 4)
+    teacher.reset(scene, 4)
+    while teacher.search.searches == 0:
+        obs, *_ = env.step(teacher.act(obs), teacher.gait_phase)
+    return teacher, obs
+
+
+def test_a_future_that_stops_short_of_the_bar_is_not_a_clean_crossing(g1_assets):
+    """Touching nothing is not enough: a future has to get past the bar's hand-back to end the
+    search early, else a robot that stalls before the bar would count as the clean way across."""
+    teacher, obs = _at_first_search(horizon=5, candidates=3)
+    assert teacher.search.futures == 3  # no 5-step future crosses: every candidate was tried
+    score, clean = teacher.search._simulate(obs, teacher.controller_state(), np.zeros((5, ACTION.size)), teacher.search.bar)
+    assert not clean and score > -CONTACT_COST  # no contact, no fall, and not across
+
+
+def test_the_search_tries_the_rest_of_its_plan_first(g1_assets, monkeypatch):
+    """MPC's warm start: the plan being carried out (clean a moment ago) before the residual's mean."""
+    teacher, obs = _at_first_search(candidates=3)
+    search, tried = teacher.search, []
+    simulate = search._simulate
+    monkeypatch.setattr(
+        search, "_simulate", lambda o, st, noise, bar: (tried.append(noise.copy()), simulate(o, st, noise, bar))[1]
+    )
+    rest = np.random.default_rng(0).normal(0.0, 0.25, (search.cfg.horizon - 10, ACTION.size))  # a plan 10 steps in
+    search._search(obs, teacher, search.bar, rest)
+    np.testing.assert_array_equal(tried[0][: len(rest)], rest)
+    assert not tried[0][len(rest) :].any() and (len(tried) == 1 or not tried[1].any())
 
 
 def test_the_searching_teacher_labels_a_students_states(g1_assets):

@@ -5,10 +5,12 @@ action is close to a crossing, not at one, and what follows the bar (a slit, a c
 speed. The privileged teacher also knows the world exactly, so near a bar it can *try*: every
 ``replan`` control steps it puts a planning copy of the world in the state the observation
 describes (:meth:`G1ObstacleEnv.restore`), simulates ``candidates`` futures of up to ``horizon``
-steps (the residual's mean, then the mean plus Gaussian noise of the residual's training spread),
+steps (the rest of the plan it is carrying out, the residual's mean, then the mean plus Gaussian
+noise of the residual's training spread),
 through the bar and ``tail`` metres past the residual's hand-back, and carries out the first
-``replan`` steps of the best: the first without an obstacle contact or a fall, else the one that
-touches latest and falls never. Sampling-based model-predictive control over the residual's own
+``replan`` steps of the best: the first that gets past the bar's hand-back without an obstacle
+contact or a fall, else the best scored (a fall costs most, then a contact, the less the later it
+comes; progress counts). Sampling-based model-predictive control over the residual's own
 exploration, as its training rollouts explored; it acts from any state (a DAgger label included).
 """
 
@@ -36,6 +38,7 @@ class BarSearchConfig:
         3.5, "m past the residual's hand-back a future is simulated to (what follows the bar counts: a ceiling, a slit).", min=0
     )
     seed: int = setting(0, "seeds the futures' noise (with the episode's seed).", min=0)
+    keep: bool = setting(True, "try the rest of the plan being carried out first, then the residual's mean (MPC warm start).")
 
     def __post_init__(self):
         check_settings(self)
@@ -87,19 +90,23 @@ class BarSearch:
         """The noise on the residual's action for this step; ``teacher`` (the one acting, its
         controller state is copied into the futures) is at ``obs``, in ``bar``'s zone."""
         if self.plan is None or self.used >= min(self.cfg.replan, len(self.plan)) or bar is not self.bar:
-            self.plan, self.used, self.bar = self._search(obs, teacher, bar), 0, bar
+            rest = self.plan[self.used :] if self.plan is not None and bar is self.bar and self.cfg.keep else None
+            self.plan, self.used, self.bar = self._search(obs, teacher, bar, rest), 0, bar
         e = self.plan[self.used]
         self.used += 1
         return e
 
-    def _search(self, obs: Observation, teacher, bar: Component) -> np.ndarray:
+    def _search(self, obs: Observation, teacher, bar: Component, rest: np.ndarray | None = None) -> np.ndarray:
+        """The noise of the future to carry out. ``rest``: what is left of the plan being carried
+        out, tried first (it was clean from a state close to this one), then the residual's mean."""
         c = self.cfg
         state = teacher.controller_state()
+        firsts = [np.zeros((c.horizon, br.ACTION.size))]
+        if rest is not None and len(rest):
+            firsts.insert(0, np.concatenate([rest, firsts[0][len(rest) :]]))
         best = None
         for k in range(c.candidates):
-            noise = np.zeros((c.horizon, br.ACTION.size))
-            if k:
-                noise = self.rng.normal(0.0, c.sigma, noise.shape)
+            noise = firsts[k] if k < len(firsts) else self.rng.normal(0.0, c.sigma, firsts[-1].shape)
             score, clean = self._simulate(obs, state, noise, bar)
             self.futures += 1
             if best is None or score > best[0]:
@@ -116,7 +123,7 @@ class BarSearch:
         m.load_controller_state(state)
         m.search = _Replay(noise)
         first_contact, fell, s = None, False, br.bar_frame(bar, PRIVILEGED.get(obs.privileged, "base_pos_w"))[0]
-        end = m.cfg.residual.after + self.cfg.tail
+        end, arrived = m.cfg.residual.after + self.cfg.tail, False
         try:
             for k in range(len(noise)):
                 sim, _, _, _, info = w.step(m.act(sim), m.gait_phase)
@@ -126,7 +133,8 @@ class BarSearch:
                     fell = True
                     break
                 s = br.bar_frame(bar, PRIVILEGED.get(sim.privileged, "base_pos_w"))[0]
-                if info.outcome == "success" or s > end:
+                arrived = info.outcome == "success"
+                if arrived or s > end:
                     break
         finally:
             m.search = None
@@ -135,4 +143,6 @@ class BarSearch:
             score -= FALL_COST
         if first_contact is not None:
             score -= CONTACT_COST + LATE_CONTACT * (len(noise) - first_contact)
-        return score, first_contact is None and not fell
+        # clean only once across: a future that stalls before the bar touches nothing either
+        crossed = arrived or s > m.cfg.residual.after
+        return score, first_contact is None and not fell and crossed
