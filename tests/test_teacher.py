@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from dwmp_data.rollout import run_episode, summarise
-from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv, yaw_of
 from dwmp_data.sim.scenes import make_scene
+from dwmp_data.spec import PRIVILEGED
 from dwmp_data.teachers import planner
 from dwmp_data.teachers.exploration import LEVELS, Explorer, parse_levels
-from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
+from dwmp_data.teachers.teacher import TRACK_VX, TRACK_VY, PrivilegedTeacher, TeacherConfig
 
 FAST = EnvConfig(render_depth=False)
 
@@ -71,3 +72,29 @@ def test_summary_rates(teacher):
     res, _ = _run(teacher, "ceil", seed=1)
     s = summarise([res, dataclasses.replace(res, outcome="fall", contact_steps=3)])["ceil"]
     assert s["episodes"] == 2 and s["success"] == 0.5 and s["fall"] == 0.5 and s["contact"] == 0.5
+
+
+@pytest.mark.parametrize("family, lateral, centres", [("narrow", 0.25, True), ("narrow", 0.05, False), ("ceil", 0.25, False)])
+def test_waiting_for_its_posture_the_teacher_centres_on_a_slit_only(g1_assets, family, lateral, centres):
+    """Just before an obstacle whose posture has not ramped in, the teacher holds its ground; well
+    off a slit's gate line it still slides onto it (a robot drifted sideways under a ceiling would
+    otherwise wait beside the wall and touch it); before a ceiling it stands."""
+    cfg = planner.PlannerConfig()
+    wanted = planner.SLIT_MODES if family == "narrow" else ("crouch", "deep_crouch")
+    scene = next(s for k in range(50) if planner.crossing_mode((s := make_scene(family, "seen", k)).components[0], cfg) in wanted)
+    c = scene.components[0]
+    obs = G1ObstacleEnv(EnvConfig(render_depth=False)).reset(scene, 0)
+    teacher = PrivilegedTeacher()
+    teacher.reset(scene, 0)
+    pos = np.asarray(c.gate[:2]) - (c.half_depth + 0.3) * c.normal + lateral * c.tangent
+    priv = obs.privileged.copy()
+    priv[PRIVILEGED.slices["base_pos_w"]][:2] = pos
+    cmd = teacher.command(dataclasses.replace(obs, privileged=priv))
+    assert 0 < teacher.field(pos).dist_to_face < 0.45 and not teacher.walker.posture_settled
+    yaw = yaw_of(PRIVILEGED.get(priv, "base_quat_w").astype(float))
+    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    v_w = rot @ (cmd[:2] * [TRACK_VX, TRACK_VY])
+    if centres:
+        assert abs(v_w @ c.normal) < 1e-9 and v_w @ c.tangent < -0.01  # sideways, back to the line
+    else:
+        np.testing.assert_array_equal(cmd[:2], 0.0)

@@ -32,6 +32,11 @@ class PlannerConfig:
     sideways_slit: float = 0.6  # slits narrower than this are crossed sideways with arms tucked
     tuck_slit: float = 1.0  # slits narrower than this are crossed with arms tucked
     deep_crouch_below: float = 1.1  # ceilings lower than this need the deep crouch
+    wait_centring: float = 0.1  # m off a slit's gate line beyond which waiting for a posture still centres
+
+
+#: The modes that cross a slit in a posture (the robot's width matters, not only its height).
+SLIT_MODES = ("tucked", "sideways")
 
 
 def crossing_mode(c: Component, cfg: PlannerConfig) -> str:
@@ -54,6 +59,8 @@ class Guidance:
     next_mode: str  # the mode of the next gate (to prepare a posture in time)
     dist_to_face: float  # along-normal distance to the next obstacle's near face (<0 once inside)
     gate: int  # index of the component being crossed, or -1 past the last one
+    normal_w: tuple[float, float] = (0.0, 0.0)  # that gate's normal (the way through), world frame
+    lateral: float = 0.0  # m off that gate's line
 
 
 def _wrap(a: float) -> float:
@@ -109,7 +116,8 @@ class DirectionField:
             heading = g.yaw
             if in_mode and g.mode == "sideways":
                 heading = _wrap(g.yaw - math.pi / 2)  # body +y along the normal: strafe through
-            return Guidance(np.array([dx * speed, dy * speed]), heading, g.mode if in_mode else "upright", g.mode, face, k)
+            mode = g.mode if in_mode else "upright"
+            return Guidance(np.array([dx * speed, dy * speed]), heading, mode, g.mode, face, k, (g.nx, g.ny), lat)
         tx, ty = self.target[0] - px, self.target[1] - py
         dist = math.hypot(tx, ty)
         speed = min(cfg.cruise_speed, max(0.15, dist)) / max(dist, 1e-6)

@@ -22,7 +22,7 @@ from dwmp_data.spec import ACTION, PRIVILEGED, STATE
 from dwmp_data.teachers import bar_residual as br
 from dwmp_data.teachers.bar_search import BarSearch, BarSearchConfig
 from dwmp_data.teachers.exploration import LEVELS, Explorer
-from dwmp_data.teachers.planner import DirectionField, PlannerConfig, _wrap
+from dwmp_data.teachers.planner import SLIT_MODES, DirectionField, PlannerConfig, _wrap
 from dwmp_data.teachers.walking import CROUCH, DEEP_CROUCH, TUCKED, UPRIGHT, WalkingController
 
 #: Walking-policy tracking ratios measured on flat ground (docs/g1_facts.md §3): commands are scaled
@@ -139,13 +139,20 @@ class PrivilegedTeacher:
         self.mode = g.mode
         c, s = math.cos(yaw), math.sin(yaw)
         vwx, vwy = float(g.velocity_w[0]), float(g.velocity_w[1])
+        if want is not UPRIGHT and g.dist_to_face < 0.45 and not self.walker.posture_settled:
+            # wait for the posture ramp just before the obstacle; before a slit, still centring on
+            # its gate line if well off it: a robot drifted sideways (under a ceiling) would wait
+            # beside a wall
+            if g.next_mode in SLIT_MODES and abs(g.lateral) > self.cfg.planner.wait_centring:
+                along = vwx * g.normal_w[0] + vwy * g.normal_w[1]
+                vwx, vwy = vwx - along * g.normal_w[0], vwy - along * g.normal_w[1]
+            else:
+                vwx = vwy = 0.0
         vx, vy = c * vwx + s * vwy, -s * vwx + c * vwy
         heading_err = 0.0 if math.isnan(g.heading) else _wrap(g.heading - yaw)
         wz = min(max(self.cfg.yaw_gain * heading_err, -self.cfg.max_yaw_rate), self.cfg.max_yaw_rate)
         if abs(heading_err) > self.cfg.turn_in_place:
             vx, vy = 0.2 * vx, 0.2 * vy
-        if want is not UPRIGHT and g.dist_to_face < 0.45 and not self.walker.posture_settled:
-            vx = vy = 0.0  # wait for the posture ramp just before the obstacle
         return np.array([min(max(vx / TRACK_VX, -1.0), 1.0), min(max(vy / TRACK_VY, -1.0), 1.0), wz])
 
     def soles(self, obs: Observation) -> np.ndarray:
