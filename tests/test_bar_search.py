@@ -103,7 +103,7 @@ def test_a_future_that_stops_short_of_the_bar_is_not_a_clean_crossing(g1_assets)
     search early, else a robot that stalls before the bar would count as the clean way across."""
     teacher, obs = _at_first_search(horizon=5, candidates=3)
     assert teacher.search.futures == 3  # no 5-step future crosses: every candidate was tried
-    score, clean, _ = teacher.search._simulate(obs, teacher.controller_state(), np.zeros((5, ACTION.size)), teacher.search.bar)
+    score, clean = teacher.search._simulate(obs, teacher.controller_state(), np.zeros((5, ACTION.size)), teacher.search.bar)
     assert not clean and score > -CONTACT_COST  # no contact, no fall, and not across
 
 
@@ -119,26 +119,6 @@ def test_the_search_tries_the_rest_of_its_plan_first(g1_assets, monkeypatch):
     search._search(obs, teacher, search.bar, rest)
     np.testing.assert_array_equal(tried[0][: len(rest)], rest)
     assert not tried[0][len(rest) :].any() and (len(tried) == 1 or not tried[1].any())
-
-
-def test_with_a_drift_the_search_comes_when_the_world_strays_from_the_plan(g1_assets):
-    """Event-triggered replanning: the chosen future's pelvis path is followed until the real pelvis
-    strays from it by more than ``drift`` (or ``replan`` steps pass)."""
-    teacher, obs = _at_first_search(drift=0.02, replan=1000)
-    search = teacher.search
-    assert search.used == 1 and len(search.path) > 50
-    priv = obs.privileged.copy()
-    on = PRIVILEGED.slices["base_pos_w"]
-    for off, due in ((0.0, False), (0.015, False), (0.03, True)):
-        priv[on][:2] = search.path[search.used] + [0.0, off]
-        assert search._due(dataclasses.replace(obs, privileged=priv), search.bar) is due, off
-    search.used = len(search.path)  # past the end of the chosen future
-    assert search._due(obs, search.bar)
-    teacher, _ = _at_first_search(replan=10)  # no drift: every 10 steps, wherever the pelvis is
-    teacher.search.used = 9
-    assert not teacher.search._due(obs, teacher.search.bar)
-    teacher.search.used = 10
-    assert teacher.search._due(obs, teacher.search.bar)
 
 
 def test_the_searching_teacher_labels_a_students_states(g1_assets):

@@ -39,12 +39,6 @@ class BarSearchConfig:
     )
     seed: int = setting(0, "seeds the futures' noise (with the episode's seed).", min=0)
     keep: bool = setting(True, "try the rest of the plan being carried out first, then the residual's mean (MPC warm start).")
-    drift: float = setting(
-        0.0,
-        "m the pelvis may stray from the chosen future's path before the next search comes early; "
-        "0: search every `replan` steps (with a drift, `replan` is the longest a plan is followed).",
-        min=0,
-    )
 
     def __post_init__(self):
         check_settings(self)
@@ -86,7 +80,7 @@ class BarSearch:
         self.world.reset(scene, seed)
         self.model.reset(scene, seed)
         self.rng = np.random.default_rng([seed, self.cfg.seed, 6007])
-        self.plan, self.path, self.used, self.bar = None, None, 0, None
+        self.plan, self.used, self.bar = None, 0, None
 
     def drop(self) -> None:
         """Out of every bar's zone: the next zone starts with a fresh search."""
@@ -95,29 +89,16 @@ class BarSearch:
     def offset(self, obs: Observation, teacher, bar: Component) -> np.ndarray:
         """The noise on the residual's action for this step; ``teacher`` (the one acting, its
         controller state is copied into the futures) is at ``obs``, in ``bar``'s zone."""
-        if self._due(obs, bar):
+        if self.plan is None or self.used >= min(self.cfg.replan, len(self.plan)) or bar is not self.bar:
             rest = self.plan[self.used :] if self.plan is not None and bar is self.bar and self.cfg.keep else None
-            (self.plan, self.path), self.used, self.bar = self._search(obs, teacher, bar, rest), 0, bar
+            self.plan, self.used, self.bar = self._search(obs, teacher, bar, rest), 0, bar
         e = self.plan[self.used]
         self.used += 1
         return e
 
-    def _due(self, obs: Observation, bar: Component) -> bool:
-        """Search now? Every ``replan`` steps, or, with a ``drift``, when the pelvis has strayed from
-        the chosen future's path (the planning world is close to the real one, not equal to it)."""
-        if self.plan is None or bar is not self.bar or self.used >= min(self.cfg.replan, len(self.plan)):
-            return True
-        if not self.cfg.drift:
-            return False
-        if self.used >= len(self.path):
-            return True  # the chosen future ended (an arrival or a fall) before the plan did
-        pos = PRIVILEGED.get(obs.privileged, "base_pos_w")[:2]
-        return float(np.linalg.norm(pos - self.path[self.used])) > self.cfg.drift
-
-    def _search(self, obs: Observation, teacher, bar: Component, rest: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The noise of the future to carry out and its pelvis path (xy before each step). ``rest``:
-        what is left of the plan being carried out, tried first (it was clean from a state close to
-        this one), then the residual's mean."""
+    def _search(self, obs: Observation, teacher, bar: Component, rest: np.ndarray | None = None) -> np.ndarray:
+        """The noise of the future to carry out. ``rest``: what is left of the plan being carried
+        out, tried first (it was clean from a state close to this one), then the residual's mean."""
         c = self.cfg
         state = teacher.controller_state()
         firsts = [np.zeros((c.horizon, br.ACTION.size))]
@@ -126,28 +107,26 @@ class BarSearch:
         best = None
         for k in range(c.candidates):
             noise = firsts[k] if k < len(firsts) else self.rng.normal(0.0, c.sigma, firsts[-1].shape)
-            score, clean, path = self._simulate(obs, state, noise, bar)
+            score, clean = self._simulate(obs, state, noise, bar)
             self.futures += 1
             if best is None or score > best[0]:
-                best = (score, noise, path)
+                best = (score, noise)
             if clean:
                 break  # the first future without contact or fall: the least change from the residual
         self.searches += 1
-        return best[1], best[2]
+        return best[1]
 
-    def _simulate(self, obs: Observation, state: dict, noise: np.ndarray, bar: Component) -> tuple[float, bool, np.ndarray]:
-        """(score, clean, pelvis path) of one future: the residual's mean plus ``noise`` while a bar is near."""
+    def _simulate(self, obs: Observation, state: dict, noise: np.ndarray, bar: Component) -> tuple[float, bool]:
+        """(score, clean) of one future: the residual's mean plus ``noise`` while a bar is near."""
         w, m = self.world, self.model
         sim = w.restore(obs)
         m.load_controller_state(state)
         m.search = _Replay(noise)
         first_contact, fell, s = None, False, br.bar_frame(bar, PRIVILEGED.get(obs.privileged, "base_pos_w"))[0]
         end, arrived = m.cfg.residual.after + self.cfg.tail, False
-        path = [PRIVILEGED.get(obs.privileged, "base_pos_w")[:2]]
         try:
             for k in range(len(noise)):
                 sim, _, _, _, info = w.step(m.act(sim), m.gait_phase)
-                path.append(PRIVILEGED.get(sim.privileged, "base_pos_w")[:2])
                 if info.contact and first_contact is None:
                     first_contact = k
                 if info.outcome == "fall":
@@ -166,4 +145,4 @@ class BarSearch:
             score -= CONTACT_COST + LATE_CONTACT * (len(noise) - first_contact)
         # clean only once across: a future that stalls before the bar touches nothing either
         crossed = arrived or s > m.cfg.residual.after
-        return score, first_contact is None and not fell and crossed, np.array(path)
+        return score, first_contact is None and not fell and crossed
