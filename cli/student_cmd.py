@@ -61,7 +61,7 @@ def finetune_student_command(
         # Not silently dropped: the labeller would be the residual alone, not the teacher named.
         raise UsageError(
             f"--teacher {rollout.policy}: finetune-student labels with a teacher's network, not yet with its bar search "
-            "(up to 16 simulated futures every 10 steps near a bar); drop '+search'"
+            "(up to 16 simulated futures every 20 steps near a bar); drop '+search'"
         )
 
     columns = (

@@ -32,7 +32,7 @@ from dwmp_data.teachers import bar_residual as br
 class BarSearchConfig:
     candidates: int = setting(16, "futures simulated per search at most (the first: the residual's mean action).", min=1)
     horizon: int = setting(300, "control steps a future is simulated for at most.", min=1)
-    replan: int = setting(10, "control steps of the chosen future carried out before the next search.", min=1)
+    replan: int = setting(20, "control steps of the chosen future carried out before the next search.", min=1)
     sigma: float = setting(0.25, "std of the noise on the residual's action in the other futures (its training noise).", min=0)
     tail: float = setting(
         3.5, "m past the residual's hand-back a future is simulated to (what follows the bar counts: a ceiling, a slit).", min=0
