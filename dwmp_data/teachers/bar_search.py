@@ -30,7 +30,11 @@ from dwmp_data.teachers import bar_residual as br
 
 @dataclass(frozen=True)
 class BarSearchConfig:
-    candidates: int = setting(16, "futures simulated per search at most (the first: the residual's mean action).", min=1)
+    candidates: int = setting(
+        16,
+        "futures simulated per search at most (the first: the rest of the plan being carried out, or the residual's mean).",
+        min=1,
+    )
     horizon: int = setting(300, "control steps a future is simulated for at most.", min=1)
     replan: int = setting(20, "control steps of the chosen future carried out before the next search.", min=1)
     sigma: float = setting(0.25, "std of the noise on the residual's action in the other futures (its training noise).", min=0)
