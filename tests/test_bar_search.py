@@ -121,6 +121,20 @@ def test_the_search_tries_the_rest_of_its_plan_first(g1_assets, monkeypatch):
     assert not tried[0][len(rest) :].any() and (len(tried) == 1 or not tried[1].any())
 
 
+def test_held_noise_is_one_offset_per_block():
+    """``hold``: each noise sample lasts that many steps (1: white; the horizon: one offset a future)."""
+    from dwmp_data.teachers.bar_search import BarSearch, BarSearchConfig
+
+    search = BarSearch.__new__(BarSearch)  # only the noise: no planning world needed
+    for hold, blocks in ((1, 300), (20, 15), (300, 1), (7, 43)):
+        search.cfg, search.rng = BarSearchConfig(hold=hold), np.random.default_rng(0)
+        noise = search._noise()
+        assert noise.shape == (300, ACTION.size)
+        assert len(np.unique(noise[:, 0])) == blocks and (noise[:hold] == noise[0]).all()
+    search.cfg, search.rng = BarSearchConfig(), np.random.default_rng(0)  # white: the draw it always was
+    np.testing.assert_array_equal(search._noise(), np.random.default_rng(0).normal(0.0, 0.25, (300, ACTION.size)))
+
+
 def test_the_searching_teacher_labels_a_students_states(g1_assets):
     """DAgger: the label of a state someone else reached, from the search too, with no effect on
     the world that is being labelled."""

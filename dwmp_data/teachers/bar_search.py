@@ -42,6 +42,9 @@ class BarSearchConfig:
         3.5, "m past the residual's hand-back a future is simulated to (what follows the bar counts: a ceiling, a slit).", min=0
     )
     seed: int = setting(0, "seeds the futures' noise (with the episode's seed).", min=0)
+    hold: int = setting(
+        1, "control steps each noise sample is held for (1: white noise; the horizon: one offset a future).", min=1
+    )
     keep: bool = setting(True, "try the rest of the plan being carried out first, then the residual's mean (MPC warm start).")
 
     def __post_init__(self):
@@ -110,7 +113,7 @@ class BarSearch:
             firsts.insert(0, np.concatenate([rest, firsts[0][len(rest) :]]))
         best = None
         for k in range(c.candidates):
-            noise = firsts[k] if k < len(firsts) else self.rng.normal(0.0, c.sigma, firsts[-1].shape)
+            noise = firsts[k] if k < len(firsts) else self._noise()
             score, clean = self._simulate(obs, state, noise, bar)
             self.futures += 1
             if best is None or score > best[0]:
@@ -119,6 +122,11 @@ class BarSearch:
                 break  # the first future without contact or fall: the least change from the residual
         self.searches += 1
         return best[1]
+
+    def _noise(self) -> np.ndarray:
+        c = self.cfg
+        held = self.rng.normal(0.0, c.sigma, (-(-c.horizon // c.hold), br.ACTION.size))
+        return np.repeat(held, c.hold, axis=0)[: c.horizon]
 
     def _simulate(self, obs: Observation, state: dict, noise: np.ndarray, bar: Component) -> tuple[float, bool]:
         """(score, clean) of one future: the residual's mean plus ``noise`` while a bar is near."""
