@@ -6,11 +6,10 @@ speed. The privileged teacher also knows the world exactly, so near a bar it can
 ``replan`` control steps it puts a planning copy of the world in the state the observation
 describes (:meth:`G1ObstacleEnv.restore`), simulates ``candidates`` futures of up to ``horizon``
 steps (the rest of the plan it is carrying out, the residual's mean, then the mean plus Gaussian
-noise of the residual's training spread),
-through the bar and ``tail`` metres past the residual's hand-back, and carries out the first
-``replan`` steps of the best: the first that gets past the bar's hand-back without an obstacle
-contact or a fall, else the best scored (a fall costs most, then a contact, the less the later it
-comes; progress counts). Sampling-based model-predictive control over the residual's own
+noise of the residual's training spread, white or held for ``hold`` steps) through the bar and
+``tail`` metres past the residual's hand-back, and carries out the first ``replan`` steps of the
+best: the first that gets past the bar's hand-back without an obstacle contact or a fall, else the
+best scored (a fall costs most, then a contact, the less the later it comes; progress counts). Sampling-based model-predictive control over the residual's own
 exploration, as its training rollouts explored; it acts from any state (a DAgger label included).
 """
 
@@ -119,7 +118,7 @@ class BarSearch:
             if best is None or score > best[0]:
                 best = (score, noise)
             if clean:
-                break  # the first future without contact or fall: the least change from the residual
+                break  # the first clean crossing: the least change from the plan and the residual
         self.searches += 1
         return best[1]
 

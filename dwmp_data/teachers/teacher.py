@@ -3,8 +3,9 @@
 It reads the ground-truth scene and base pose (``Observation.privileged``), follows the
 :mod:`planner` field, switches posture before each obstacle (standing still while a posture
 ramps in when it must; before a slit, sliding back onto its line if it drifted off) and outputs
-the 29 joint targets of the walking policy: the action the student imitates. An exploration level perturbs it like a teacher still in training; ``label``
-gives the unperturbed expert action for any state, whoever acted (DAgger).
+the 29 joint targets of the walking policy: the action the student imitates. An exploration level
+perturbs it like a teacher still in training; ``label`` gives the unperturbed expert action for any
+state, whoever acted (DAgger).
 """
 
 from __future__ import annotations
