@@ -9,8 +9,9 @@ steps (the rest of the plan it is carrying out, the residual's mean, then the me
 noise of the residual's training spread, white or held for ``hold`` steps) through the bar and
 ``tail`` metres past the residual's hand-back, and carries out the first ``replan`` steps of the
 best: the first that gets past the bar's hand-back without an obstacle contact or a fall, else the
-best scored (a fall costs most, then a contact, the less the later it comes; progress counts). Sampling-based model-predictive control over the residual's own
-exploration, as its training rollouts explored; it acts from any state (a DAgger label included).
+best scored (a fall costs most, then a contact, the less the later it comes; progress counts).
+Sampling-based model-predictive control over the residual's own exploration, as its training
+rollouts explored; it acts from any state (a DAgger label included).
 """
 
 from __future__ import annotations
