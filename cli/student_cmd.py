@@ -10,7 +10,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from cli.common import console, friendly, out
 from cli.options import Group, RolloutOptions, with_configs
 from cli.policies import teacher_config_of
-from dwmp_data.errors import UsageError
 from dwmp_models.config import FinetuneConfig, StudentConfig
 
 #: The student's training scenes and sensors; the teacher spec names the walking policy that labels its states.
@@ -57,12 +56,6 @@ def finetune_student_command(
     from dwmp_models.finetune import finetune_student
 
     teacher = teacher_config_of(rollout.policy)
-    if teacher.bar_search is not None:
-        # Not silently dropped: the labeller would be the residual alone, not the teacher named.
-        raise UsageError(
-            f"--teacher {rollout.policy}: finetune-student labels with a teacher's network, not yet with its bar search "
-            "(up to 16 simulated futures every 20 steps near a bar); drop '+search'"
-        )
 
     columns = (
         TextColumn("[bold]{task.description}"),
@@ -105,6 +98,7 @@ def finetune_student_command(
                 resume=resume,
                 walking_policy=teacher.walking_policy,
                 bar_residual=teacher.bar_residual,
+                bar_search=teacher.bar_search,
                 on_iteration=on_iteration,
                 log=console.print,
             )

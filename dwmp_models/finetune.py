@@ -65,6 +65,7 @@ from dwmp_data.signals import StopRequest
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import SPLITS
 from dwmp_data.spec import wire_signature
+from dwmp_data.teachers.bar_search import BarSearchConfig
 from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
 from dwmp_data.vec_rollout import run_episodes
 from dwmp_models.batch import Batch, Normalizer
@@ -380,6 +381,7 @@ def finetune_student(
     resume: bool = False,
     walking_policy: str = "fastsac",
     bar_residual: str | None = None,
+    bar_search: BarSearchConfig | None = None,
     on_iteration=None,
     log=print,
 ) -> dict:
@@ -398,7 +400,8 @@ def finetune_student(
     if not resume and student_dataset.exists():
         raise ExistsError(f"{student_dataset} already exists; choose another --student-dataset (or --resume)")
     env_cfg = replace(env_cfg, max_time_s=cfg.max_episode_s)
-    teacher_cfg = TeacherConfig(walking_policy=walking_policy, bar_residual=bar_residual)  # the DAgger labeler
+    # the DAgger labeller (with bar_search: the search's labels, up to 16 simulated futures every 20 steps near a bar)
+    teacher_cfg = TeacherConfig(walking_policy=walking_policy, bar_residual=bar_residual, bar_search=bar_search)
     if not env_cfg.render_depth:
         raise UsageError("the student sees depth: the environment must render it")
 
@@ -434,6 +437,7 @@ def finetune_student(
         "env": _env_dict(env_cfg),
         "walking_policy": walking_policy,
         "bar_residual": bar_residual,
+        "bar_search": asdict(bar_search) if bar_search is not None else None,
         "world_model": str(world_model) if world_model else None,
     }
 

@@ -164,19 +164,3 @@ def test_search_specs():
         teacher_config_of("teacher+bar_wip+bar_wip+search")
     with pytest.raises(UsageError, match="name one"):
         TeacherConfig(bar_search=teacher_config_of("teacher+bar_wip+search").bar_search)
-
-
-def test_finetune_student_refuses_a_searching_labeller_rather_than_dropping_it(tmp_path):
-    from test_cli import dwmp
-
-    res = dwmp(
-        "finetune-student",
-        "--teacher-dataset",
-        str(tmp_path / "d"),
-        "--teacher",
-        "teacher+bar_wip+search",
-        "--out",
-        str(tmp_path / "s"),
-    )
-    assert res.returncode == 2 and "drop '+search'" in " ".join(res.stderr.split()), res.stderr
-    assert not (tmp_path / "s").exists()

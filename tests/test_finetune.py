@@ -54,7 +54,7 @@ def tiny_wm(tiny_dataset, tmp_path_factory):
     return out
 
 
-def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False):
+def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False, families=FAMILIES, **teacher):
     from dwmp_models.finetune import finetune_student
 
     return finetune_student(
@@ -63,9 +63,10 @@ def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False):
         out,
         cfg,
         StudentConfig(representation=representation, hidden=32),
-        FAMILIES,
+        families,
         resume=resume,
         log=lambda *_: None,
+        **teacher,
     )
 
 
@@ -252,3 +253,37 @@ def test_resume_refuses_changed_settings_and_accepts_ones_added_since(tiny_datas
     torch.save(ck, out / "last.pt")
     summary = _run(tiny_dataset, tiny_wm, out, replace(one, iterations=2, bc_warmup_steps=99), resume=True)
     assert summary["iteration"] == 2
+
+
+def test_a_searching_teacher_labels_the_students_states(tiny_dataset, tiny_wm, tmp_path):
+    """``--teacher teacher+bar_wip+search``: the same student in the same states, labelled by the
+    search instead of the residual alone; the run records it, and a resume without it is refused."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from dwmp_data.features import TEACHER_ACTION_KEY
+    from dwmp_data.teachers.bar_search import BarSearchConfig
+    from dwmp_models.checkpoint import CheckpointError
+
+    cfg = replace(TINY, iterations=1, episodes_per_iter=1, envs=1, beta=0.0, lambda_rl=0.0, explore_std=0.0, eval_every=5)
+    search = BarSearchConfig(candidates=3, horizon=12, replan=4, tail=0.0)
+    cols = {}
+    for name, bs in (("residual", None), ("search", search)):
+        out = tmp_path / name
+        _run(tiny_dataset, tiny_wm, out, cfg, families=("bar",), bar_residual="bar_wip", bar_search=bs)
+        lds = LeRobotDataset(f"local/{name}", root=out / "student_dataset")
+        cols[name] = {k: np.stack([lds[i][k].numpy() for i in range(len(lds))]) for k in ("action", TEACHER_ACTION_KEY)}
+    assert np.array_equal(cols["residual"]["action"], cols["search"]["action"])  # beta 0: the student acted, alike
+    label, plain = cols["search"][TEACHER_ACTION_KEY], cols["residual"][TEACHER_ACTION_KEY]
+    assert label.shape == plain.shape and not np.allclose(label, plain)
+    ck = torch.load(tmp_path / "search" / "last.pt", weights_only=False)
+    assert ck["settings"]["bar_search"]["candidates"] == 3
+    with pytest.raises(CheckpointError, match="bar_search"):
+        _run(
+            tiny_dataset,
+            tiny_wm,
+            tmp_path / "search",
+            replace(cfg, iterations=2),
+            resume=True,
+            families=("bar",),
+            bar_residual="bar_wip",
+        )
