@@ -104,14 +104,20 @@ def _second_differences(inv: np.ndarray, axis: int) -> np.ndarray:
     """(inv[i-1] - 2 inv[i] + inv[i+1]) / inv[i] along ``axis`` of (N, H, W) inverse depth (0: a
     hole, -1: far-clipped); NaN where it cannot be taken (an image border, a hole among the three),
     BLIND where a surface meets the far clip (no curve can be read there)."""
-    a = np.moveaxis(inv, axis, -1)
-    d = np.full_like(a, np.nan)
-    lo, mid, hi = a[..., :-2], a[..., 1:-1], a[..., 2:]
-    ok = (lo > 0) & (mid > 0) & (hi > 0)
-    far = (lo < 0) | (mid < 0) | (hi < 0)
-    mixed = far & ((lo > 0) | (mid > 0) | (hi > 0))
-    d[..., 1:-1] = np.where(ok, (lo - 2 * mid + hi) / np.where(ok, mid, 1.0), np.where(mixed, BLIND, np.nan))
-    return np.moveaxis(d, -1, axis)
+    # slices along ``axis`` in place (a moved axis makes every pass strided: 2x slower)
+    n = inv.shape[axis]
+    cut = lambda a, b: (slice(None),) * axis + (slice(a, b),)
+    lo, mid, hi = inv[cut(0, n - 2)], inv[cut(1, n - 1)], inv[cut(2, n)]
+    pos, neg = inv > 0, inv < 0
+    ok = pos[cut(0, n - 2)] & pos[cut(1, n - 1)] & pos[cut(2, n)]
+    mixed = (neg[cut(0, n - 2)] | neg[cut(1, n - 1)] | neg[cut(2, n)]) & (
+        pos[cut(0, n - 2)] | pos[cut(1, n - 1)] | pos[cut(2, n)]
+    )
+    d = np.full(inv.shape, np.nan, dtype=inv.dtype)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        blind, nan = np.asarray(BLIND, inv.dtype), np.asarray(np.nan, inv.dtype)  # no float64 pass
+        d[cut(1, n - 1)] = np.where(ok, (lo - 2 * mid + hi) / mid, np.where(mixed, blind, nan))
+    return d
 
 
 def _kink_error(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
