@@ -57,6 +57,9 @@ def run_record(run: str, ck: dict, representation: str) -> dict:
     seed = ft.pop("seed")
     for k in ("threads", "device"):  # how fast, not what is learned
         ft.pop(k, None)
+    setup = {"finetune": ft, "student": st["student"], "env": st["env"], "world_model": ck.get("world_model_config")}
+    if st.get("bar_residual") or st.get("bar_search"):  # a labeller other than the default teacher's
+        setup["labeller"] = {k: st.get(k) for k in ("walking_policy", "bar_residual", "bar_search")}
     return {
         "run": run,
         "representation": representation,
@@ -64,7 +67,7 @@ def run_record(run: str, ck: dict, representation: str) -> dict:
         "best_iteration": ck["iteration"],
         "iterations_run": iterations_run(Path(run)),
         "teacher_dataset": ck["teacher_dataset"]["identity"],
-        "setup": {"finetune": ft, "student": st["student"], "env": st["env"], "world_model": ck.get("world_model_config")},
+        "setup": setup,
     }
 
 

@@ -352,3 +352,18 @@ def test_student_table_merges_only_what_shares_one_table(tmp_path, monkeypatch):
     del unrecorded["results"]["runs"]
     with pytest.raises(st.TableError, match="not all with their training setup"):
         merge(evaluation(0, 0.4), unrecorded)
+
+
+def test_a_student_labelled_by_another_teacher_is_another_setup(monkeypatch, tmp_path):
+    """Runs are averaged as seeds only with the same labeller: a bar residual or the bar search in
+    the run's settings is part of its setup; the default teacher's runs keep the setup they had."""
+    monkeypatch.syspath_prepend(str(BENCH))
+    ev = _load("student_eval")
+    settings = {"finetune": {"seed": 3, "threads": 1, "iterations": 50}, "student": {}, "env": {}, "walking_policy": "fastsac"}
+    ck = {"settings": settings, "iteration": 35, "teacher_dataset": {"identity": "abc"}}
+    plain = ev.run_record(str(tmp_path), ck, "dwmp")
+    assert plain["seed"] == 3 and "labeller" not in plain["setup"] and "threads" not in plain["setup"]["finetune"]
+    searched = {**settings, "bar_residual": "bar_wip", "bar_search": {"candidates": 16}}
+    rec = ev.run_record(str(tmp_path), {**ck, "settings": searched}, "dwmp")
+    assert rec["setup"]["labeller"] == {"walking_policy": "fastsac", "bar_residual": "bar_wip", "bar_search": {"candidates": 16}}
+    assert rec["setup"] != plain["setup"]
