@@ -107,12 +107,10 @@ def _second_differences(inv: np.ndarray, axis: int) -> np.ndarray:
     # slices along ``axis`` in place (a moved axis makes every pass strided: 2x slower)
     n = inv.shape[axis]
     cut = lambda a, b: (slice(None),) * axis + (slice(a, b),)
-    lo, mid, hi = inv[cut(0, n - 2)], inv[cut(1, n - 1)], inv[cut(2, n)]
-    pos, neg = inv > 0, inv < 0
-    ok = pos[cut(0, n - 2)] & pos[cut(1, n - 1)] & pos[cut(2, n)]
-    mixed = (neg[cut(0, n - 2)] | neg[cut(1, n - 1)] | neg[cut(2, n)]) & (
-        pos[cut(0, n - 2)] | pos[cut(1, n - 1)] | pos[cut(2, n)]
-    )
+    three = lambda a: (a[cut(0, n - 2)], a[cut(1, n - 1)], a[cut(2, n)])  # i-1, i, i+1
+    (lo, mid, hi), (p0, p1, p2), (n0, n1, n2) = three(inv), three(inv > 0), three(inv < 0)
+    ok = p0 & p1 & p2
+    mixed = (n0 | n1 | n2) & (p0 | p1 | p2)
     d = np.full(inv.shape, np.nan, dtype=inv.dtype)
     with np.errstate(divide="ignore", invalid="ignore"):
         blind, nan = np.asarray(BLIND, inv.dtype), np.asarray(np.nan, inv.dtype)  # no float64 pass
