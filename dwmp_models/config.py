@@ -297,6 +297,13 @@ class FinetuneConfig:
     lambda_bc: float = setting(
         1.0, "lambda_bc: weight of the teacher-action negative log-likelihood (Eq. student_loss).", min=0.0
     )
+    nll_beta: float = setting(
+        0.0,
+        "beta-NLL for the BC term: weight each joint's negative log-likelihood by its std^(2 beta), held constant "
+        "(0: the paper's plain NLL; 1: every mean fitted as by least squares, however unsure the policy is there).",
+        min=0.0,
+        max=1.0,
+    )
     lambda_rl: float = setting(
         0.0,
         "Weight of Eq. (student_loss)'s reward term: the advantage-weighted log-likelihood of the executed actions on "

@@ -33,7 +33,8 @@ the student's own states), plus the reward term ``lambda_rl`` x advantage-weight
 (AWR) on D_student: the executed actions' log-likelihood weighted by exp(advantage), advantages from
 a critic fitted to the env's discounted return. Rollouts with the policy's mean execute nothing
 but the mean, so the term needs ``explore_std`` > 0 (noise on the mean in training rollouts; the
-paper samples a_t ~ pi_theta). Off by default.
+paper samples a_t ~ pi_theta). Off by default. ``nll_beta`` > 0 weights the BC term's joints by
+their std (beta-NLL), so that states where the policy is unsure keep their pull on its mean.
 
 Every iteration ends with a checkpoint (policy, world model, optimisers, every RNG, the replay
 buffer as a pointer into the run's LeRobot dataset, evaluation history): a run killed at any point
@@ -223,9 +224,13 @@ def student_loss(student: Student, parts: list[Part], cfg: FinetuneConfig, criti
     (clipped), A_t = G_t - V(x_t) normalised by its std; the critic V fits G_t (its loss is returned apart)."""
     terms, bc = {}, 0.0
     for p in parts:
-        nll = student.nll(p.x, p.labels, p.mask)
-        terms[p.name] = nll
-        bc = bc + p.share * nll
+        if cfg.nll_beta > 0:
+            weighted = student.nll(p.x, p.labels, p.mask, cfg.nll_beta)
+            with torch.no_grad():  # logged as the plain NLL, comparable across settings
+                terms[p.name] = student.nll(p.x, p.labels, p.mask)
+        else:
+            weighted = terms[p.name] = student.nll(p.x, p.labels, p.mask)
+        bc = bc + p.share * weighted
     total = cfg.lambda_bc * bc
     critic_loss = None
     if critic is not None:

@@ -172,15 +172,23 @@ class Student(nn.Module):
         x = self.representation.windows(batch)
         return x if self.representation.trained_by_policy_loss else x.detach()
 
-    def step_nll(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """-log pi(a | x) summed over the joints, per step (B, T)."""
+    def step_nll(self, x: torch.Tensor, action: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+        """-log pi(a | x) summed over the joints, per step (B, T).
+
+        ``beta`` > 0 weights each joint's term by its std^(2 beta), held constant (beta-NLL, Seitzer et
+        al. 2022): plain NLL lets the policy widen its std where the teacher is hard to fit (a turn in
+        place before a slit) and so learn its mean there least; beta 1 fits every mean as least
+        squares does while the std still calibrates. The value is then a weighted NLL, not -log pi."""
         assert action.shape == (*x.shape[:-1], ACTION_DIM), f"action {tuple(action.shape)} for features {tuple(x.shape)}"
         mean, std = self.policy(x)
-        return (0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI).sum(-1)
+        per_joint = 0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI
+        if beta > 0:
+            per_joint = per_joint * std.detach().pow(2 * beta)
+        return per_joint.sum(-1)
 
-    def nll(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """-log pi(a | x) summed over the joints, mean over valid (B, T) steps (the BC term of Eq. student_loss)."""
-        return masked_mean(self.step_nll(x, action), mask)
+    def nll(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+        """The BC term of Eq. student_loss: :meth:`step_nll`'s mean over valid (B, T) steps."""
+        return masked_mean(self.step_nll(x, action, beta), mask)
 
 
 # ---------------------------------------------------------------- observations -> network inputs

@@ -53,6 +53,25 @@ def test_nll_is_the_gaussian_negative_log_likelihood():
     assert (std >= s.cfg.min_std).all()
 
 
+def test_beta_nll_pulls_every_mean_as_least_squares_does():
+    """beta 1: the gradient on each joint's mean is (mean - a) whatever the std (plain NLL divides it
+    by std^2, so the states the policy is unsure of teach its mean least); beta 0 is the plain NLL."""
+    s = _student("raw")
+    x = torch.randn(4, 6, s.representation.feature_dim)
+    a = torch.randn(4, 6, ACTION_DIM)
+    mean, std = s.policy(x)
+    grads = {}
+    for beta in (0.0, 1.0):
+        m = mean.detach().requires_grad_(True)
+        s.policy = lambda _x, m=m: (m, std.detach())
+        s.step_nll(x, a, beta).sum().backward()
+        grads[beta] = m.grad
+    del s.policy
+    torch.testing.assert_close(grads[1.0], mean.detach() - a)
+    torch.testing.assert_close(grads[0.0], (mean.detach() - a) / std.detach().square())
+    assert torch.equal(s.step_nll(x, a), s.step_nll(x, a, 0.0))
+
+
 @pytest.mark.parametrize("representation", REPRESENTATIONS)
 def test_windowed_features_equal_the_online_steps(representation):
     """What the student is trained on (windows from the datasets) is what it acts on (one step at a time)."""
