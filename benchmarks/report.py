@@ -704,6 +704,25 @@ def _student_lateral(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("student_slit")
+def _student_slit(r: dict, args: dict) -> list[str]:
+    def cell(s: dict) -> str:
+        head = f"**{s['clean_success']:.2f}** / {s['success']:.2f}"
+        if "sideways" not in s:
+            return f"{head} · never at the wall"
+        return f"{head} · {s['sideways']:.2f} sideways · {s['median_turn_error_deg']:.0f}° · {100 * s['mean_offset_m']:.1f} cm"
+
+    rows = [[name, *[cell(t[k]) for k in ("seen", "unseen")]] for name, t in r["rows"].items()]
+    who = "; ".join(f"{k}: {v}" for k, v in r["policies"].items())
+    return table(["policy", "seen", "unseen"], rows) + [
+        "",
+        f"Cells: **clean success** / success with contacts allowed · share of episodes crossing the wall's centre "
+        f"plane turned sideways (within {r['sideways_deg']:g}° of the teacher's 90° turn) · median turn error there · "
+        f"mean offset from the slit's centre there; {r['episodes']} Narrow scenes per split, the same for every policy. "
+        f"Policies: {who}. Curves: `{r['png']}`.",
+    ]
+
+
 @renders("student_onnx_speed")
 def _student_onnx_speed(r: dict, args: dict) -> list[str]:
     target = r["target_ms"]
@@ -753,6 +772,7 @@ LIBS = {
     "student_rollout_speed": ("mujoco", "torch", "onnxruntime"),
     "student_eval": ("mujoco", "torch", "onnxruntime"),
     "student_lateral": ("mujoco", "torch", "onnxruntime"),
+    "student_slit": ("mujoco", "torch", "onnxruntime"),
     "student_table": (),
     "student_onnx_speed": ("torch", "onnxruntime"),
 }

@@ -38,21 +38,37 @@ from dwmp_models.student import StudentBatchPolicy, load_student, torch_threads
 BIN_M = 0.05
 
 
-def bar_frame(scene: SceneRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(centre, normal, along) of the scene's first bar, unit vectors in the world's xy plane."""
-    bar = next(c for c in scene.components if c.kind == "bar")
-    n = np.array([math.cos(bar.yaw), math.sin(bar.yaw)])
-    return np.asarray(bar.center[:2], float), n, np.array([-n[1], n[0]])
+def obstacle_frame(scene: SceneRecord, kind: str = "bar") -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(passage, normal, along, yaw of the normal) of the scene's first ``kind`` component in the
+    world's xy plane; the passage is a bar's centre or a slit's centre."""
+    comp = next(c for c in scene.components if c.kind == kind)
+    n = np.array([math.cos(comp.yaw), math.sin(comp.yaw)])
+    return np.asarray(comp.gate, float), n, np.array([-n[1], n[0]]), comp.yaw
 
 
-def crossing(ep: EpisodeData, scene: SceneRecord) -> dict[str, np.ndarray]:
-    """The base in the bar's frame, every step: u (along the normal, < 0 before the bar), lateral, its rate."""
-    c, n, t = bar_frame(scene)
+def crossing(ep: EpisodeData, scene: SceneRecord, kind: str = "bar") -> dict[str, np.ndarray]:
+    """The base in the obstacle's frame, every step: u (along the normal, < 0 before it), lateral, its
+    rate, and the heading off the normal (rad, wrapped to (-pi, pi])."""
+    c, n, t, yaw = obstacle_frame(scene, kind)
     xy = np.stack([PRIVILEGED.get(p, "base_pos_w")[:2] for p in ep.privileged]) - c
+    w, x, y, z = np.stack([PRIVILEGED.get(p, "base_quat_w") for p in ep.privileged]).T
+    heading = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) - yaw
     u, lat = xy @ n, xy @ t
     if u[0] > 0:  # the robot starts on the far side of the normal: flip so it walks towards +u
-        u, lat = -u, -lat
-    return {"u": u, "lateral": lat, "v_lateral": np.gradient(lat) * CONTROL_HZ}
+        u, lat, heading = -u, -lat, heading + math.pi
+    heading = np.angle(np.exp(1j * heading))
+    return {"u": u, "lateral": lat, "v_lateral": np.gradient(lat) * CONTROL_HZ, "heading": heading}
+
+
+def policies(args) -> dict:
+    """NAME -> (batch policy, description): the privileged teacher on the env's clock, then every --student."""
+    out = {"teacher": (TeacherBatchPolicy(PrivilegedTeacher, shadow=True), "privileged teacher (fastsac), on the env's clock")}
+    for spec in args.student:
+        name, _, run = spec.partition("=")
+        student, norm, ck = load_student(Path(run))
+        desc = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
+        out[name] = (StudentBatchPolicy(student, norm, args.envs, engine=args.engine), desc)
+    return out
 
 
 def summary(curves: list[dict], window: float) -> dict:
@@ -93,19 +109,10 @@ def main() -> None:
     clock = _record.start()
     items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == "bar"]
     env_cfg = EnvConfig(max_time_s=args.max_episode_s)
-    policies = {
-        "teacher": (TeacherBatchPolicy(PrivilegedTeacher, shadow=True), "privileged teacher (fastsac), on the env's clock")
-    }
-    for spec in args.student:
-        name, _, run = spec.partition("=")
-        student, norm, ck = load_student(Path(run))
-        desc = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
-        policies[name] = (StudentBatchPolicy(student, norm, args.envs, engine=args.engine), desc)
-
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
     lo, hi = -1.5, 1.0
-    for k, (name, (policy, desc)) in enumerate(policies.items()):
+    for k, (name, (policy, desc)) in enumerate(policies(args).items()):
         with torch_threads(1):
             eps = run_episodes(policy, items, env_cfg, args.envs, 2)
         curves = [crossing(e, item_scene(it)) for e, it in zip(eps, items)]

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -367,3 +368,26 @@ def test_a_student_labelled_by_another_teacher_is_another_setup(monkeypatch, tmp
     rec = ev.run_record(str(tmp_path), {**ck, "settings": searched}, "dwmp")
     assert rec["setup"]["labeller"] == {"walking_policy": "fastsac", "bar_residual": "bar_wip", "bar_search": {"candidates": 16}}
     assert rec["setup"] != plain["setup"]
+
+
+def test_slit_crossing_reads_the_turn_at_the_wall_and_renders_it():
+    slit = _load("student_slit")
+    u = np.linspace(-1.0, 0.5, 16)
+    heading = np.radians(np.where(u < -0.5, 0.0, -88.0))  # turned (either way) before the wall
+    lateral = np.full(16, 0.03)
+    turned = slit.at_wall({"u": u, "heading": heading, "lateral": lateral})
+    assert turned["turn_error_deg"] == pytest.approx(2.0) and turned["offset_m"] == pytest.approx(0.03)
+    facing = slit.at_wall({"u": u, "heading": np.zeros(16), "lateral": -lateral})
+    assert facing["turn_error_deg"] == pytest.approx(90.0) and facing["offset_m"] == pytest.approx(0.03)
+    assert slit.at_wall({"u": u - 2.0, "heading": heading, "lateral": lateral}) is None  # never reached it
+
+    class R:
+        def __init__(self, clean):
+            self.clean_success, self.outcome = clean, "success"
+
+    s = slit.summary([turned, facing, None], [R(True), R(False), R(False)])
+    assert s["reached_wall"] == pytest.approx(2 / 3) and s["sideways"] == 0.5 and s["success"] == 1.0
+    rows = {"teacher": {"seen": s, "unseen": slit.summary([None], [R(False)])}}
+    res = {"rows": rows, "policies": {"teacher": "t"}, "episodes": 3, "sideways_deg": 20.0, "png": "p.png"}
+    text = "\n".join(report.RENDERERS["student_slit"](res, {}))
+    assert "| teacher | **0.33** / 1.00 · 0.50 sideways · 46° · 3.0 cm | **0.00** / 1.00 · never at the wall |" in text

@@ -1,0 +1,129 @@
+"""How teacher and students pass Narrow's slit: turned sideways (the teacher's way through a slit
+narrower than the robot's shoulders), how far off the slit's centre, and whether they touch it.
+
+A slit of 0.40-0.55 m leaves ~5 cm either side of the robot's 0.29 m depth and is narrower than its
+0.43 m tucked width, so the teacher stops ~0.7 m before the wall, turns 90 degrees in place and
+strafes through. A student that walks on facing the wall squeezes through with contacts, or not at
+all. Clean success says that it failed; this says how. Each policy runs the same Narrow scenes
+(seen and unseen, the policy's mean, lockstep envs), every episode in its slit's frame: ``u`` the
+distance past the wall's centre plane along its normal, ``lateral`` the offset from the slit's
+centre along the wall, ``heading`` the base's yaw off the normal. At the step the base crosses the
+wall's centre plane the table takes the turn error (degrees off sideways, 0 = the teacher's pose)
+and the offset; the PNG draws the heading and the offset against ``u``.
+
+    python benchmarks/student_slit.py --student dwmp=runs/student_dwmp [--episodes 10] \\
+        [--out benchmarks/student_slit.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import _record
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from student_eval import add_scene_args, scenes
+from student_lateral import binned, crossing, policies
+
+from dwmp_data.collect import item_scene
+from dwmp_data.rollout import EpisodeResult
+from dwmp_data.sim.env import EnvConfig
+from dwmp_data.sim.scenes import SPLITS
+from dwmp_data.vec_rollout import run_episodes
+from dwmp_models.student import torch_threads
+
+#: A crossing counts as sideways within this many degrees of the teacher's 90-degree turn.
+SIDEWAYS_DEG = 20.0
+
+
+def at_wall(curve: dict[str, np.ndarray]) -> dict | None:
+    """Turn error (deg off sideways) and |offset| (m) at the first step past the wall's centre plane;
+    None when the episode never gets there."""
+    past = np.flatnonzero(curve["u"] >= 0.0)
+    if not len(past):
+        return None
+    i = int(past[0])
+    turn = abs(90.0 - abs(math.degrees(float(curve["heading"][i]))))
+    return {"turn_error_deg": turn, "offset_m": abs(float(curve["lateral"][i]))}
+
+
+def summary(crossings: list[dict | None], results: list[EpisodeResult]) -> dict:
+    reached = [c for c in crossings if c is not None]
+    out = {
+        "episodes": len(crossings),
+        "reached_wall": len(reached) / len(crossings),
+        "clean_success": float(np.mean([r.clean_success for r in results])),
+        "success": float(np.mean([r.outcome == "success" for r in results])),
+    }
+    if reached:
+        turn = np.array([c["turn_error_deg"] for c in reached])
+        out.update(
+            sideways=float(np.mean(turn <= SIDEWAYS_DEG)),
+            median_turn_error_deg=float(np.median(turn)),
+            mean_offset_m=float(np.mean([c["offset_m"] for c in reached])),
+        )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_scene_args(ap, 10, "Narrow scenes per split")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/student_slit.png"))
+    _record.add_results_arg(ap, "student_slit")
+    args = ap.parse_args()
+    clock = _record.start()
+    items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == "narrow"]
+    env_cfg = EnvConfig(max_time_s=args.max_episode_s)
+
+    fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
+    rows, meta = {}, {}
+    lo, hi = -1.5, 1.0
+    for k, (name, (policy, desc)) in enumerate(policies(args).items()):
+        with torch_threads(1):
+            eps = run_episodes(policy, items, env_cfg, args.envs, 2)
+        curves = [crossing(e, item_scene(it), "narrow") for e, it in zip(eps, items)]
+        results = [EpisodeResult.of(e.meta) for e in eps]
+        walls = [at_wall(c) for c in curves]
+        rows[name] = {
+            split: summary([w for w, r in zip(walls, results) if r.split == split], [r for r in results if r.split == split])
+            for split in SPLITS
+        }
+        meta[name] = desc
+        colour = f"C{k}"
+        for cv in curves:
+            cv["heading_deg"] = np.degrees(np.abs(cv["heading"]))
+            keep = (cv["u"] > lo) & (cv["u"] < hi)
+            ax[0].plot(cv["u"][keep], cv["heading_deg"][keep], color=colour, alpha=0.15, lw=0.7)
+            ax[1].plot(cv["u"][keep], cv["lateral"][keep], color=colour, alpha=0.15, lw=0.7)
+        for a, key in zip(ax, ("heading_deg", "lateral")):
+            x, m = binned(curves, key, lo, hi)
+            a.plot(x, m, color=colour, lw=2.2, label=f"{name} (mean of {len(curves)})")
+        print(f"{name:16s} " + " ".join(f"{s}: {rows[name][s]}" for s in SPLITS))
+    for a in ax:
+        a.axvline(0.0, color="k", lw=1, ls="--")
+        a.grid(alpha=0.3)
+    ax[0].axhline(90.0, color="k", lw=0.8, ls=":")
+    ax[0].set_ylabel("|heading off the wall's normal| (deg; 90 = sideways)")
+    ax[1].set_ylabel("offset from the slit's centre (m)")
+    ax[1].set_xlabel("distance past the wall's centre plane along its normal (m)")
+    ax[0].set_title("Passing Narrow's slit: turn and offset of the base")
+    ax[0].legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    _record.write(
+        args.results,
+        "student_slit",
+        args,
+        {"rows": rows, "policies": meta, "episodes": args.episodes, "sideways_deg": SIDEWAYS_DEG, "png": str(args.out)},
+        clock,
+    )
+
+
+if __name__ == "__main__":
+    main()
