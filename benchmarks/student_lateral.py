@@ -97,6 +97,29 @@ def binned(curves: list[dict], key: str, lo: float, hi: float) -> tuple[np.ndarr
     return (edges[:-1] + edges[1:]) / 2, mean
 
 
+def draw(ax, curves: list[dict], keys: tuple[str, str], colour: str, name: str, u_range: tuple[float, float]) -> None:
+    """One policy's episodes against u, thin, and their mean per bin, bold: ``keys[i]`` in panel i."""
+    lo, hi = u_range
+    for cv in curves:
+        keep = (cv["u"] > lo) & (cv["u"] < hi)
+        for a, key in zip(ax, keys):
+            a.plot(cv["u"][keep], cv[key][keep], color=colour, alpha=0.15, lw=0.7)
+    for a, key in zip(ax, keys):
+        x, m = binned(curves, key, lo, hi)
+        a.plot(x, m, color=colour, lw=2.2, label=f"{name} (mean of {len(curves)})")
+
+
+def save(fig, ax, out: Path) -> None:
+    """The obstacle's plane marked, a grid and the legend, written to ``out``."""
+    for a in ax:
+        a.axvline(0.0, color="k", lw=1, ls="--")
+        a.grid(alpha=0.3)
+    ax[0].legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scene_args(ap, 10, "Bar scenes per split")
@@ -120,26 +143,13 @@ def main() -> None:
         rows[name]["all"] = summary(curves, args.window)
         rows[name]["success"] = float(np.mean([e.meta.outcome == "success" for e in eps]))
         meta[name] = desc
-        colour = f"C{k}"
-        for cv in curves:
-            keep = (cv["u"] > lo) & (cv["u"] < hi)
-            ax[0].plot(cv["u"][keep], cv["v_lateral"][keep], color=colour, alpha=0.15, lw=0.7)
-            ax[1].plot(cv["u"][keep], cv["lateral"][keep], color=colour, alpha=0.15, lw=0.7)
-        for a, key in zip(ax, ("v_lateral", "lateral")):
-            x, m = binned(curves, key, lo, hi)
-            a.plot(x, m, color=colour, lw=2.2, label=f"{name} (mean of {len(curves)})")
+        draw(ax, curves, ("v_lateral", "lateral"), f"C{k}", name, (lo, hi))
         print(f"{name:16s} " + " ".join(f"{s}: {rows[name][s]}" for s in (*SPLITS, "all")))
-    for a in ax:
-        a.axvline(0.0, color="k", lw=1, ls="--")
-        a.grid(alpha=0.3)
     ax[0].set_ylabel("lateral velocity (m/s)")
     ax[1].set_ylabel("lateral position (m)")
     ax[1].set_xlabel("distance past the bar along its normal (m)")
     ax[0].set_title("Crossing Bar: lateral motion of the base (Fig. 6-7)")
-    ax[0].legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
+    save(fig, ax, args.out)
     _record.write(
         args.results,
         "student_lateral",

@@ -28,7 +28,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from student_eval import add_scene_args, scenes
-from student_lateral import binned, crossing, policies
+from student_lateral import crossing, draw, policies, save
 
 from dwmp_data.collect import item_scene
 from dwmp_data.rollout import EpisodeResult
@@ -94,28 +94,16 @@ def main() -> None:
             for split in SPLITS
         }
         meta[name] = desc
-        colour = f"C{k}"
         for cv in curves:
             cv["heading_deg"] = np.degrees(np.abs(cv["heading"]))
-            keep = (cv["u"] > lo) & (cv["u"] < hi)
-            ax[0].plot(cv["u"][keep], cv["heading_deg"][keep], color=colour, alpha=0.15, lw=0.7)
-            ax[1].plot(cv["u"][keep], cv["lateral"][keep], color=colour, alpha=0.15, lw=0.7)
-        for a, key in zip(ax, ("heading_deg", "lateral")):
-            x, m = binned(curves, key, lo, hi)
-            a.plot(x, m, color=colour, lw=2.2, label=f"{name} (mean of {len(curves)})")
+        draw(ax, curves, ("heading_deg", "lateral"), f"C{k}", name, (lo, hi))
         print(f"{name:16s} " + " ".join(f"{s}: {rows[name][s]}" for s in SPLITS))
-    for a in ax:
-        a.axvline(0.0, color="k", lw=1, ls="--")
-        a.grid(alpha=0.3)
     ax[0].axhline(90.0, color="k", lw=0.8, ls=":")
     ax[0].set_ylabel("|heading off the wall's normal| (deg; 90 = sideways)")
     ax[1].set_ylabel("offset from the slit's centre (m)")
     ax[1].set_xlabel("distance past the wall's centre plane along its normal (m)")
     ax[0].set_title("Passing Narrow's slit: turn and offset of the base")
-    ax[0].legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
+    save(fig, ax, args.out)
     _record.write(
         args.results,
         "student_slit",
