@@ -224,13 +224,9 @@ def student_loss(student: Student, parts: list[Part], cfg: FinetuneConfig, criti
     (clipped), A_t = G_t - V(x_t) normalised by its std; the critic V fits G_t (its loss is returned apart)."""
     terms, bc = {}, 0.0
     for p in parts:
-        if cfg.nll_beta > 0:
-            weighted = student.nll(p.x, p.labels, p.mask, cfg.nll_beta)
-            with torch.no_grad():  # logged as the plain NLL, comparable across settings
-                terms[p.name] = student.nll(p.x, p.labels, p.mask)
-        else:
-            weighted = terms[p.name] = student.nll(p.x, p.labels, p.mask)
-        bc = bc + p.share * weighted
+        # logged: the plain NLL (comparable across --nll-beta) and the mean's squared error (what is executed)
+        loss, terms[p.name], terms[f"{p.name}_mse"] = student.bc_terms(p.x, p.labels, p.mask, cfg.nll_beta)
+        bc = bc + p.share * loss
     total = cfg.lambda_bc * bc
     critic_loss = None
     if critic is not None:

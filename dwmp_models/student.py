@@ -179,16 +179,22 @@ class Student(nn.Module):
         al. 2022): plain NLL lets the policy widen its std where the teacher is hard to fit (a turn in
         place before a slit) and so learn its mean there least; beta 1 fits every mean as least
         squares does while the std still calibrates. The value is then a weighted NLL, not -log pi."""
-        assert action.shape == (*x.shape[:-1], ACTION_DIM), f"action {tuple(action.shape)} for features {tuple(x.shape)}"
-        mean, std = self.policy(x)
-        per_joint = 0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI
-        if beta > 0:
-            per_joint = per_joint * std.detach().pow(2 * beta)
-        return per_joint.sum(-1)
+        return self.bc_terms(x, action, None, beta)[0]
 
     def nll(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
         """The BC term of Eq. student_loss: :meth:`step_nll`'s mean over valid (B, T) steps."""
-        return masked_mean(self.step_nll(x, action, beta), mask)
+        return self.bc_terms(x, action, mask, beta)[0]
+
+    def bc_terms(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor | None, beta: float = 0.0) -> tuple:
+        """(loss, plain NLL, squared error of the mean per joint) from one pass of the head: the loss as
+        :meth:`step_nll` defines it, the other two detached, for the logs. Per step (B, T) when ``mask``
+        is None, else their means over its valid steps."""
+        assert action.shape == (*x.shape[:-1], ACTION_DIM), f"action {tuple(action.shape)} for features {tuple(x.shape)}"
+        mean, std = self.policy(x)
+        per_joint = 0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI
+        loss = (per_joint * std.detach().pow(2 * beta) if beta > 0 else per_joint).sum(-1)
+        out = (loss, per_joint.detach().sum(-1), (action - mean).detach().square().mean(-1))
+        return out if mask is None else tuple(masked_mean(v, mask) for v in out)
 
 
 # ---------------------------------------------------------------- observations -> network inputs

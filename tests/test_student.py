@@ -70,6 +70,11 @@ def test_beta_nll_pulls_every_mean_as_least_squares_does():
     torch.testing.assert_close(grads[1.0], mean.detach() - a)
     torch.testing.assert_close(grads[0.0], (mean.detach() - a) / std.detach().square())
     assert torch.equal(s.step_nll(x, a), s.step_nll(x, a, 0.0))
+    mask = torch.ones(4, 6)
+    loss, nll, mse = s.bc_terms(x, a, mask, 1.0)
+    assert float(nll) == pytest.approx(float(s.nll(x, a, mask)), rel=1e-6)  # logged as the plain NLL
+    assert float(mse) == pytest.approx(float((mean - a).square().mean()), rel=1e-5)
+    assert not nll.requires_grad and loss.requires_grad
 
 
 @pytest.mark.parametrize("representation", REPRESENTATIONS)
