@@ -228,6 +228,8 @@ REPRESENTATIONS = ("dwmp", "dwmp-nokoopman", "dreamer", "vae", "raw")
 #: What runs the student's step in lockstep rollouts (training and evaluation): its exported ONNX
 #: graph in onnxruntime (the deployed artifact; ~2.3x faster at 16 envs) or torch itself.
 ENGINES = ("onnx", "torch")
+#: What beta-NLL's std weight is taken over (Student.step_nll): each joint's own, or a step's mean.
+NLL_BETA_PER = ("joint", "step")
 #: The world-model kind each representation reads its features from (raw: none, trained end to end).
 REPRESENTATION_MODEL = {"dwmp": "dwmp", "dwmp-nokoopman": "dwmp", "dreamer": "dreamer", "vae": "vae", "raw": None}
 
@@ -299,10 +301,15 @@ class FinetuneConfig:
     )
     nll_beta: float = setting(
         0.0,
-        "beta-NLL for the BC term: weight each joint's negative log-likelihood by its std^(2 beta), held constant "
-        "(0: the paper's plain NLL; 1: every mean fitted as by least squares, however unsure the policy is there).",
+        "beta-NLL for the BC term: weight the negative log-likelihood by std^(2 beta), held constant, so that the "
+        "states the policy is unsure of keep their pull on its mean (0: the paper's plain NLL).",
         min=0.0,
         max=1.0,
+    )
+    nll_beta_per: str = setting(
+        "joint",
+        "What --nll-beta's std is: joint (each joint's own; beta 1 = least squares on every mean) | step (the "
+        "geometric mean over a step's joints: steps weigh alike, joints keep plain NLL's weighting within a step).",
     )
     lambda_rl: float = setting(
         0.0,
@@ -341,6 +348,7 @@ class FinetuneConfig:
     def __post_init__(self):
         check_settings(self)
         check_choice(self.engine, ENGINES, "engine")
+        check_choice(self.nll_beta_per, NLL_BETA_PER, "nll_beta_per")
         check_choice(self.device, DEVICES, "device")
         if self.lambda_rl > 0 and self.explore_std == 0:
             raise UsageError("--lambda-rl weighs executed actions against the policy's mean: give the rollouts --explore-std > 0")

@@ -33,8 +33,8 @@ the student's own states), plus the reward term ``lambda_rl`` x advantage-weight
 (AWR) on D_student: the executed actions' log-likelihood weighted by exp(advantage), advantages from
 a critic fitted to the env's discounted return. Rollouts with the policy's mean execute nothing
 but the mean, so the term needs ``explore_std`` > 0 (noise on the mean in training rollouts; the
-paper samples a_t ~ pi_theta). Off by default. ``nll_beta`` > 0 weights the BC term's joints by
-their std (beta-NLL), so that states where the policy is unsure keep their pull on its mean.
+paper samples a_t ~ pi_theta). Off by default. ``nll_beta`` > 0 weights the BC term by the
+policy's std (beta-NLL, per joint or per step), so that states where it is unsure keep their pull on its mean.
 
 Every iteration ends with a checkpoint (policy, world model, optimisers, every RNG, the replay
 buffer as a pointer into the run's LeRobot dataset, evaluation history): a run killed at any point
@@ -225,7 +225,7 @@ def student_loss(student: Student, parts: list[Part], cfg: FinetuneConfig, criti
     terms, bc = {}, 0.0
     for p in parts:
         # logged: the plain NLL (comparable across --nll-beta) and the mean's squared error (what is executed)
-        loss, terms[p.name], terms[f"{p.name}_mse"] = student.bc_terms(p.x, p.labels, p.mask, cfg.nll_beta)
+        loss, terms[p.name], terms[f"{p.name}_mse"] = student.bc_terms(p.x, p.labels, p.mask, cfg.nll_beta, cfg.nll_beta_per)
         bc = bc + p.share * loss
     total = cfg.lambda_bc * bc
     critic_loss = None

@@ -38,7 +38,7 @@ from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, DEPTH_SHAPE, STATE, wire_signature
 from dwmp_models.batch import ACTION_DIM, NORM_CLIP, PROP_DIM, Batch, Normalizer, depth_unit
 from dwmp_models.checkpoint import CheckpointError, read_checkpoint
-from dwmp_models.config import ENGINES, StudentConfig, WorldModelConfig, check_choice
+from dwmp_models.config import ENGINES, NLL_BETA_PER, StudentConfig, WorldModelConfig, check_choice
 from dwmp_models.factory import build_world_model
 from dwmp_models.layers import ConvEncoder, gaussian_params, masked_mean, mlp
 from dwmp_models.world_model import State, WorldModel
@@ -172,28 +172,36 @@ class Student(nn.Module):
         x = self.representation.windows(batch)
         return x if self.representation.trained_by_policy_loss else x.detach()
 
-    def step_nll(self, x: torch.Tensor, action: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+    def step_nll(self, x: torch.Tensor, action: torch.Tensor, beta: float = 0.0, per: str = "joint") -> torch.Tensor:
         """-log pi(a | x) summed over the joints, per step (B, T).
 
-        ``beta`` > 0 weights each joint's term by its std^(2 beta), held constant (beta-NLL, Seitzer et
-        al. 2022): plain NLL lets the policy widen its std where the teacher is hard to fit (a turn in
-        place before a slit) and so learn its mean there least; beta 1 fits every mean as least
-        squares does while the std still calibrates. The value is then a weighted NLL, not -log pi."""
-        return self.bc_terms(x, action, None, beta)[0]
+        ``beta`` > 0 is beta-NLL (Seitzer et al. 2022): plain NLL lets the policy widen its std where
+        the teacher is hard to fit (a turn in place before a slit) and so learn its mean there least.
+        ``per="joint"`` weights each joint's term by its own std^(2 beta), held constant (beta 1 fits
+        every mean as least squares does); ``per="step"`` weights a step's terms by the geometric mean
+        of its stds^(2 beta), so that steps weigh alike while each joint keeps plain NLL's precision
+        weighting within a step. The value is then a weighted NLL, not -log pi."""
+        return self.bc_terms(x, action, None, beta, per)[0]
 
-    def nll(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+    def nll(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor, beta: float = 0.0, per: str = "joint"):
         """The BC term of Eq. student_loss: :meth:`step_nll`'s mean over valid (B, T) steps."""
-        return self.bc_terms(x, action, mask, beta)[0]
+        return self.bc_terms(x, action, mask, beta, per)[0]
 
-    def bc_terms(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor | None, beta: float = 0.0) -> tuple:
+    def bc_terms(self, x, action: torch.Tensor, mask: torch.Tensor | None, beta: float = 0.0, per: str = "joint") -> tuple:
         """(loss, plain NLL, squared error of the mean per joint) from one pass of the head: the loss as
         :meth:`step_nll` defines it, the other two detached, for the logs. Per step (B, T) when ``mask``
         is None, else their means over its valid steps."""
         assert action.shape == (*x.shape[:-1], ACTION_DIM), f"action {tuple(action.shape)} for features {tuple(x.shape)}"
+        check_choice(per, NLL_BETA_PER, "nll_beta_per")
         mean, std = self.policy(x)
         per_joint = 0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI
-        loss = (per_joint * std.detach().pow(2 * beta) if beta > 0 else per_joint).sum(-1)
-        out = (loss, per_joint.detach().sum(-1), (action - mean).detach().square().mean(-1))
+        if beta > 0:
+            log_std = std.detach().log()
+            log_std = log_std if per == "joint" else log_std.mean(-1, keepdim=True)
+            per_joint = per_joint * torch.exp(2 * beta * log_std)
+        loss = per_joint.sum(-1)
+        nll = (0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI).detach().sum(-1) if beta > 0 else loss.detach()
+        out = (loss, nll, (action - mean).detach().square().mean(-1))
         return out if mask is None else tuple(masked_mean(v, mask) for v in out)
 
 

@@ -54,21 +54,25 @@ def test_nll_is_the_gaussian_negative_log_likelihood():
 
 
 def test_beta_nll_pulls_every_mean_as_least_squares_does():
-    """beta 1: the gradient on each joint's mean is (mean - a) whatever the std (plain NLL divides it
-    by std^2, so the states the policy is unsure of teach its mean least); beta 0 is the plain NLL."""
+    """beta 1 per joint: the gradient on each joint's mean is (mean - a) whatever the std (plain NLL
+    divides it by std^2, so the states the policy is unsure of teach its mean least); per step: the
+    steps weigh alike, the joints as in plain NLL; beta 0 is the plain NLL."""
     s = _student("raw")
     x = torch.randn(4, 6, s.representation.feature_dim)
     a = torch.randn(4, 6, ACTION_DIM)
     mean, std = s.policy(x)
     grads = {}
-    for beta in (0.0, 1.0):
+    for beta, per in ((0.0, "joint"), (1.0, "joint"), (1.0, "step")):
         m = mean.detach().requires_grad_(True)
         s.policy = lambda _x, m=m: (m, std.detach())
-        s.step_nll(x, a, beta).sum().backward()
-        grads[beta] = m.grad
+        s.step_nll(x, a, beta, per).sum().backward()
+        grads[beta, per] = m.grad
     del s.policy
-    torch.testing.assert_close(grads[1.0], mean.detach() - a)
-    torch.testing.assert_close(grads[0.0], (mean.detach() - a) / std.detach().square())
+    err, var = mean.detach() - a, std.detach().square()
+    torch.testing.assert_close(grads[1.0, "joint"], err)
+    torch.testing.assert_close(grads[0.0, "joint"], err / var)
+    # per step: plain NLL's weighting of the joints within a step, times the step's geometric-mean variance
+    torch.testing.assert_close(grads[1.0, "step"], err / var * var.log().mean(-1, keepdim=True).exp())
     assert torch.equal(s.step_nll(x, a), s.step_nll(x, a, 0.0))
     mask = torch.ones(4, 6)
     loss, nll, mse = s.bc_terms(x, a, mask, 1.0)
