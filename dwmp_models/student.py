@@ -195,13 +195,12 @@ class Student(nn.Module):
         check_choice(per, NLL_BETA_PER, "nll_beta_per")
         mean, std = self.policy(x)
         per_joint = 0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI
+        weighted = per_joint
         if beta > 0:
             log_std = std.detach().log()
             log_std = log_std if per == "joint" else log_std.mean(-1, keepdim=True)
-            per_joint = per_joint * torch.exp(2 * beta * log_std)
-        loss = per_joint.sum(-1)
-        nll = (0.5 * ((action - mean) / std).square() + std.log() + 0.5 * LOG_2PI).detach().sum(-1) if beta > 0 else loss.detach()
-        out = (loss, nll, (action - mean).detach().square().mean(-1))
+            weighted = per_joint * torch.exp(2 * beta * log_std)
+        out = (weighted.sum(-1), per_joint.detach().sum(-1), (action - mean).detach().square().mean(-1))
         return out if mask is None else tuple(masked_mean(v, mask) for v in out)
 
 
