@@ -8,6 +8,12 @@ The teacher runs as ``dwmp eval`` runs it (its own gait clock); students run in 
 (``dwmp_data.vec_rollout``), their best checkpoints, the policy's mean.
 
     python benchmarks/student_eval.py --student dwmp=runs/student_dwmp [--student raw=runs/student_raw] [--episodes 20]
+
+A student trained on another teacher's data and labels (``finetune-student --teacher
+teacher+bar_wip+search``) is compared with that teacher: ``--teacher teacher+bar_wip+search``. Its
+teacher row then differs from the default teacher's, which student_table.py refuses to merge: write
+it outside that script's default ``student_eval*.json`` (``--results
+benchmarks/results/student_search_eval.json``).
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from pathlib import Path
 
 import _record
 
+from cli.policies import teacher_config_of
 from dwmp_data.collect import PlanItem
 from dwmp_data.rollout import EpisodeResult, evaluate, summarise
 from dwmp_data.sim.env import EnvConfig
@@ -108,6 +115,7 @@ def add_scene_args(ap, episodes: int, what: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scene_args(ap, 20, "per family and split")
+    ap.add_argument("--teacher", default="teacher", help="the teacher's row: a teacher spec as dwmp eval takes it")
     _record.add_results_arg(ap, "student_eval")
     args = ap.parse_args()
     clock = _record.start()
@@ -115,14 +123,16 @@ def main() -> None:
     env_cfg = EnvConfig(max_time_s=args.max_episode_s)
     rows, walls = {}, {}
 
+    teacher = PrivilegedTeacher(teacher_config_of(args.teacher))
     t0 = time.perf_counter()
     res = [
         r
         for split in SPLITS
-        for r in evaluate(PrivilegedTeacher(), list(FAMILIES), split, args.episodes, args.seed, args.difficulty, env_cfg)
+        for r in evaluate(teacher, list(FAMILIES), split, args.episodes, args.seed, args.difficulty, env_cfg)
     ]
     rows["teacher"], walls["teacher"] = table_of(res), time.perf_counter() - t0
-    meta = {"teacher": "privileged teacher (fastsac), exploration 0"}
+    who = "fastsac" if args.teacher == "teacher" else args.teacher
+    meta = {"teacher": f"privileged teacher ({who}), exploration 0"}
     runs = {}  # what student_table.py checks before it averages runs as seeds of one row
 
     for spec in args.student:
