@@ -45,6 +45,12 @@ PAPER = {
 }
 
 
+#: finetune-student settings added after runs were first evaluated, with the default that reproduces
+#: those runs: left out of a run's setup at that default, so that a run trained since still counts as
+#: a seed of the same recipe.
+ADDED_AT_DEFAULT = {"nll_beta": 0.0, "nll_beta_per": "joint"}
+
+
 def scenes(episodes: int, seed: int, difficulty: float) -> list[PlanItem]:
     """``episodes`` scenes per family and split; scene seed ``seed + k``: the scenes ``rollout.evaluate``
     (the teacher's row) runs, as plan items for the students' lockstep envs."""
@@ -64,6 +70,9 @@ def run_record(run: str, ck: dict, representation: str) -> dict:
     seed = ft.pop("seed")
     for k in ("threads", "device"):  # how fast, not what is learned
         ft.pop(k, None)
+    for k, default in ADDED_AT_DEFAULT.items():  # at its default, a later setting changes nothing learned
+        if ft.get(k, default) == default:
+            ft.pop(k, None)
     setup = {"finetune": ft, "student": st["student"], "env": st["env"], "world_model": ck.get("world_model_config")}
     if st.get("bar_residual") or st.get("bar_search"):  # a labeller other than the default teacher's
         setup["labeller"] = {k: st.get(k) for k in ("walking_policy", "bar_residual", "bar_search")}

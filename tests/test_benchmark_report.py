@@ -368,6 +368,11 @@ def test_a_student_labelled_by_another_teacher_is_another_setup(monkeypatch, tmp
     rec = ev.run_record(str(tmp_path), {**ck, "settings": searched}, "dwmp")
     assert rec["setup"]["labeller"] == {"walking_policy": "fastsac", "bar_residual": "bar_wip", "bar_search": {"candidates": 16}}
     assert rec["setup"] != plain["setup"]
+    # a setting added since, at the default that reproduces the old runs, leaves the setup as it was
+    later = {**settings, "finetune": {**settings["finetune"], "nll_beta": 0.0, "nll_beta_per": "joint"}}
+    assert ev.run_record(str(tmp_path), {**ck, "settings": later}, "dwmp")["setup"] == plain["setup"]
+    beta = {**settings, "finetune": {**settings["finetune"], "nll_beta": 1.0, "nll_beta_per": "step"}}
+    assert ev.run_record(str(tmp_path), {**ck, "settings": beta}, "dwmp")["setup"]["finetune"]["nll_beta"] == 1.0
 
 
 def test_slit_crossing_reads_the_turn_at_the_wall_and_renders_it():
