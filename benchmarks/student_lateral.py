@@ -60,6 +60,17 @@ def crossing(ep: EpisodeData, scene: SceneRecord, kind: str = "bar") -> dict[str
     return {"u": u, "lateral": lat, "v_lateral": np.gradient(lat) * CONTROL_HZ, "heading": heading}
 
 
+def family_crossings(args, family: str, kind: str):
+    """(name, description, episodes, curves) per policy (:func:`policies`) over ``family``'s scenes of
+    student_eval.py, each episode in its first ``kind`` obstacle's frame (:func:`crossing`)."""
+    items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == family]
+    env_cfg = EnvConfig(max_time_s=args.max_episode_s)
+    for name, (policy, desc) in policies(args).items():
+        with torch_threads(1):
+            eps = run_episodes(policy, items, env_cfg, args.envs, 2)
+        yield name, desc, eps, [crossing(e, item_scene(it), kind) for e, it in zip(eps, items)]
+
+
 def policies(args) -> dict:
     """NAME -> (batch policy, description): the privileged teacher on the env's clock, then every --student."""
     out = {"teacher": (TeacherBatchPolicy(PrivilegedTeacher, shadow=True), "privileged teacher (fastsac), on the env's clock")}
@@ -130,15 +141,10 @@ def main() -> None:
     if not args.student:
         ap.error("give at least one --student NAME=RUN_DIR")
     clock = _record.start()
-    items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == "bar"]
-    env_cfg = EnvConfig(max_time_s=args.max_episode_s)
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
     lo, hi = -1.5, 1.0
-    for k, (name, (policy, desc)) in enumerate(policies(args).items()):
-        with torch_threads(1):
-            eps = run_episodes(policy, items, env_cfg, args.envs, 2)
-        curves = [crossing(e, item_scene(it)) for e, it in zip(eps, items)]
+    for k, (name, desc, eps, curves) in enumerate(family_crossings(args, "bar", "bar")):
         rows[name] = {split: summary([c for c, e in zip(curves, eps) if e.meta.split == split], args.window) for split in SPLITS}
         rows[name]["all"] = summary(curves, args.window)
         rows[name]["success"] = float(np.mean([e.meta.outcome == "success" for e in eps]))

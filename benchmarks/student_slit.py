@@ -27,15 +27,11 @@ import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-from student_eval import add_scene_args, scenes
-from student_lateral import crossing, draw, policies, save
+from student_eval import add_scene_args
+from student_lateral import draw, family_crossings, save
 
-from dwmp_data.collect import item_scene
 from dwmp_data.rollout import EpisodeResult
-from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import SPLITS
-from dwmp_data.vec_rollout import run_episodes
-from dwmp_models.student import torch_threads
 
 #: A crossing counts as sideways within this many degrees of the teacher's 90-degree turn.
 SIDEWAYS_DEG = 20.0
@@ -77,16 +73,10 @@ def main() -> None:
     _record.add_results_arg(ap, "student_slit")
     args = ap.parse_args()
     clock = _record.start()
-    items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == "narrow"]
-    env_cfg = EnvConfig(max_time_s=args.max_episode_s)
-
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
     lo, hi = -1.5, 1.0
-    for k, (name, (policy, desc)) in enumerate(policies(args).items()):
-        with torch_threads(1):
-            eps = run_episodes(policy, items, env_cfg, args.envs, 2)
-        curves = [crossing(e, item_scene(it), "narrow") for e, it in zip(eps, items)]
+    for k, (name, desc, eps, curves) in enumerate(family_crossings(args, "narrow", "narrow")):
         results = [EpisodeResult.of(e.meta) for e in eps]
         walls = [at_wall(c) for c in curves]
         rows[name] = {
