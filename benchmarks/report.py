@@ -650,10 +650,30 @@ def _student_eval(r: dict, args: dict) -> list[str]:
         rows.append([f"paper: {name}", "—", *[f"{v:.2f}" for v in vals]])
     out = table(["policy", "split", *fams], rows)
     who = "; ".join(f"{k}: {v}" for k, v in r["policies"].items())
-    return out + [
+    out += [
         "",
         f"Cells: **clean success** (no obstacle contact: the paper's metric) / success with contacts allowed; "
         f"{r['episodes']} episodes per family and split, the same scenes for every policy. Policies: {who}.",
+    ]
+    return out + (_student_endings(r) if "contacts" in r else [])
+
+
+def _student_endings(r: dict) -> list[str]:
+    """How each policy's episodes end per family (seen / unseen) and which bodies touched what."""
+    rows = []
+    for name, t in r["rows"].items():
+        for f in r["families"]:
+            s, u = t["seen"][f], t["unseen"][f]
+            rows.append(
+                [name, f, *[f"{s[k]:.2f} / {u[k]:.2f}" for k in ("contact", "fall", "timeout")]]
+                + [touched(r["contacts"][name].get(f, []), s["episodes"] + u["episodes"])]
+            )
+    return [
+        "",
+        *table(["policy", "family", "contact", "fall", "timeout", "who touched what (episodes, both splits)"], rows),
+        "",
+        "Rates seen / unseen: contact = touched an obstacle at any time (the episode went on), fall and timeout = how "
+        "it ended short of the target.",
     ]
 
 

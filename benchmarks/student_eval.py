@@ -28,7 +28,7 @@ import _record
 
 from cli.policies import teacher_config_of
 from dwmp_data.collect import PlanItem
-from dwmp_data.rollout import EpisodeResult, evaluate, summarise
+from dwmp_data.rollout import EpisodeResult, contact_summary, evaluate, summarise
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import FAMILIES, SPLITS
 from dwmp_data.teachers.teacher import PrivilegedTeacher
@@ -140,6 +140,7 @@ def main() -> None:
         for r in evaluate(teacher, list(FAMILIES), split, args.episodes, args.seed, args.difficulty, env_cfg)
     ]
     rows["teacher"], walls["teacher"] = table_of(res), time.perf_counter() - t0
+    touched = {"teacher": contact_summary(res)}  # per family, both splits: what a clean cell failed on
     who = "fastsac" if args.teacher == "teacher" else args.teacher
     meta = {"teacher": f"privileged teacher ({who}), exploration 0"}
     runs = {}  # what student_table.py checks before it averages runs as seeds of one row
@@ -152,6 +153,7 @@ def main() -> None:
             eps = run_episodes(StudentBatchPolicy(student, norm, args.envs, engine=args.engine), items, env_cfg, args.envs, 2)
         res = [EpisodeResult.of(e.meta) for e in eps]
         rows[name], walls[name] = table_of(res), time.perf_counter() - t0
+        touched[name] = contact_summary(res)
         done, planned = iterations_run(Path(run)), ck["settings"]["finetune"]["iterations"]
         stopped = f", stopped after {done} of {planned} iterations" if done is not None and done < planned else ""
         meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']}{stopped})"
@@ -168,6 +170,7 @@ def main() -> None:
         {
             "families": list(FAMILIES),
             "rows": rows,
+            "contacts": touched,
             "policies": meta,
             "runs": runs,
             "wall_s": walls,

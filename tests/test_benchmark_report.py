@@ -355,6 +355,22 @@ def test_student_table_merges_only_what_shares_one_table(tmp_path, monkeypatch):
         merge(evaluation(0, 0.4), unrecorded)
 
 
+def test_student_eval_says_how_episodes_ended_and_what_touched():
+    """An evaluation that recorded its contacts gets a second table: per policy and family, contact,
+    fall and timeout rates (seen / unseen) and the bodies that touched, over both splits."""
+    rec = json.loads((BENCH / "results" / "student_eval.json").read_text())
+    res = rec["results"]
+    assert "\n".join(report.RENDERERS["student_eval"](res, {})).count("who touched what") == 0  # older records render as before
+    res["contacts"] = {name: {f: [] for f in res["families"]} for name in res["rows"]}
+    res["contacts"]["teacher"]["bar"] = [{"obstacle": "bar", "body": "left_ankle_roll_link", "episodes": 30, "steps": 90}]
+    text = "\n".join(report.RENDERERS["student_eval"](res, {}))
+    t = res["rows"]["teacher"]
+    bar = f"{t['seen']['bar']['contact']:.2f} / {t['unseen']['bar']['contact']:.2f}"
+    assert f"| teacher | bar | {bar} |" in text
+    assert "bar: left_ankle_roll_link 30/40 |" in text  # 20 episodes per split, both splits
+    assert "| teacher | ceil |" in text and text.count("| none |") == len(res["rows"]) * len(res["families"]) - 1
+
+
 def test_a_student_labelled_by_another_teacher_is_another_setup(monkeypatch, tmp_path):
     """Runs are averaged as seeds only with the same labeller: a bar residual or the bar search in
     the run's settings is part of its setup; the default teacher's runs keep the setup they had."""
