@@ -44,10 +44,19 @@ class ConvEncoder(nn.Module):
         self.out_dim = math.prod(self.out_grid)
 
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
+        """Windows (B, T, H, W) encode each run of repeated frames once: the 10 Hz camera's frame is held
+        for 5 control steps, so ~80 % of a window's frames repeat the one before (the same embedding,
+        its gradient summed over the steps that read it, as encoding every copy would give)."""
         assert depth.shape[-2:] == self.depth_shape, f"depth {tuple(depth.shape)} vs {self.depth_shape}"
         lead = depth.shape[:-2]
-        x = self.net(depth.reshape(-1, 1, *self.depth_shape))
-        return x.reshape(*lead, self.out_dim)
+        if depth.dim() < 4:
+            return self.net(depth.reshape(-1, 1, *self.depth_shape)).reshape(*lead, self.out_dim)
+        frames = depth.reshape(-1, depth.shape[-3], *self.depth_shape)  # (B, T, H, W)
+        new = torch.ones(frames.shape[:2], dtype=torch.bool, device=depth.device)
+        new[:, 1:] = (frames[:, 1:] != frames[:, :-1]).flatten(2).any(-1)
+        new = new.flatten()
+        x = self.net(frames.flatten(0, 1)[new].unsqueeze(1))
+        return x[new.cumsum(0) - 1].reshape(*lead, self.out_dim)
 
 
 class ConvDecoder(nn.Module):

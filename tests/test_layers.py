@@ -86,6 +86,32 @@ def test_conv_encoder_and_decoder_keep_leading_dims_and_treat_samples_independen
         enc(torch.rand(2, 16, 8))
 
 
+def test_conv_encoder_encodes_a_held_camera_frame_once_with_every_copys_gradient():
+    """A window's repeated frames (the 10 Hz camera held for 5 control steps) go through the convs once;
+    embeddings and parameter gradients are those of encoding every copy (float64: to rounding)."""
+    torch.manual_seed(0)
+    enc = ConvEncoder((4, 8), (16, 16)).double()
+    depth = torch.rand(3, 10, 16, 16, dtype=torch.float64)
+    depth[:, 1:5] = depth[:, :1]  # held frames; a frame equal to an earlier, not the previous, one is new
+    depth[:, 6:9] = depth[:, 5:6]
+    depth[:, 9] = depth[:, 0]
+    depth[2] = 0.0  # a padded window: one run
+    seen = []
+    hook = enc.net.register_forward_hook(lambda m, i, o: seen.append(i[0].shape[0]))
+    w = torch.randn(3, 10, enc.out_dim, dtype=torch.float64)
+    e = enc(depth)
+    (e * w).sum().backward()
+    grads = [p.grad.clone() for p in enc.parameters()]
+    hook.remove()
+    assert seen == [3 + 3 + 1]  # runs per window: 0-4, 5-8, 9 | 0-4, 5-8, 9 | all
+    enc.zero_grad()
+    every = enc.net(depth.reshape(-1, 1, 16, 16)).reshape(3, 10, enc.out_dim)
+    (every * w).sum().backward()
+    torch.testing.assert_close(e, every, rtol=0, atol=1e-12)
+    for g, p in zip(grads, enc.parameters()):
+        torch.testing.assert_close(g, p.grad, rtol=1e-10, atol=1e-12)
+
+
 # ------------------------------------------------------------------ Gaussians
 def test_gaussian_params_softplus_std_floored_at_min_std():
     x = torch.tensor([[0.5, -2.0, -100.0, 0.0, 3.0, -40.0]])
