@@ -178,11 +178,10 @@ def update_world_model(model, buffer: ReplayBuffer, norm: Normalizer, opt, cfg: 
 
 
 # ---------------------------------------------------------------- line 6
-def loss_mask(batch: Batch, burn_in: int) -> torch.Tensor:
-    """Valid steps after the burn-in: the recurrent state has seen ``burn_in`` frames of the window."""
-    m = batch.mask.clone()
-    m[:, :burn_in] = 0.0
-    return m
+def after_burn_in(v: torch.Tensor | None, burn_in: int) -> torch.Tensor | None:
+    """A window tensor's steps after the burn-in, the only ones with a loss: the recurrent state has
+    seen ``burn_in`` frames of the window there (the head then runs on a quarter of the steps)."""
+    return None if v is None else v[:, burn_in:]
 
 
 @dataclass
@@ -263,8 +262,17 @@ def draw(teacher: WindowSampler, buffer: ReplayBuffer, norm: Normalizer, n: int,
 
 def drawn_parts(student: Student, teacher, buffer, norm, cfg: FinetuneConfig, device) -> list[Part]:
     """One minibatch's :class:`Part` per dataset, its features encoded now."""
+    k = cfg.burn_in
     return [
-        Part(name, student.features(b), labels, loss_mask(b, cfg.burn_in), share, b.action if ret is not None else None, ret)
+        Part(
+            name,
+            after_burn_in(student.features(b), k),  # features over the whole window, then its loss steps
+            after_burn_in(labels, k),
+            after_burn_in(b.mask, k),
+            share,
+            after_burn_in(b.action, k) if ret is not None else None,
+            after_burn_in(ret, k),
+        )
         for name, b, labels, share, ret in draw(teacher, buffer, norm, cfg.batch, cfg, device)
     ]
 

@@ -287,3 +287,30 @@ def test_a_searching_teacher_labels_the_students_states(tiny_dataset, tiny_wm, t
             families=("bar",),
             bar_residual="bar_wip",
         )
+
+
+def test_the_policy_loss_reads_the_window_after_its_burn_in_alone(tiny_dataset, tiny_wm):
+    """drawn_parts keeps only the steps after the burn-in (features computed over the whole window):
+    L_student equals the masked loss over whole windows with the burn-in's steps masked out."""
+    from dwmp_data.features import MODEL_KEYS
+    from dwmp_data.sampler import FrameStore, WindowSampler
+    from dwmp_models.batch import Batch
+    from dwmp_models.checkpoint import load_world_model
+    from dwmp_models.finetune import Part, drawn_parts, student_loss
+    from dwmp_models.replay import ReplayBuffer
+    from dwmp_models.student import build_student
+
+    model, norm, ck = load_world_model(tiny_wm)
+    torch.manual_seed(0)
+    student = build_student(StudentConfig(hidden=16), model, tuple(ck["model_config"]["channels"]), model.depth_shape)
+    store = FrameStore.open(tiny_dataset, log=lambda *_: None)
+    cfg = replace(TINY, nll_beta=0.5, nll_beta_per="step")
+    sampler = lambda: WindowSampler(store, seq_len=cfg.seq_len, keys=MODEL_KEYS, part="train", seed=3)
+    (part,) = drawn_parts(student, sampler(), ReplayBuffer(1, cfg.seq_len), norm, cfg, torch.device("cpu"))
+    assert part.x.shape[1] == part.mask.shape[1] == cfg.seq_len - cfg.burn_in
+    b = Batch.from_windows(sampler().sample(cfg.batch), norm)
+    mask = b.mask.clone()
+    mask[:, : cfg.burn_in] = 0.0
+    whole = Part("bc_teacher", student.features(b), b.action, mask, 1.0)
+    got, want = student_loss(student, [part], cfg)[0], student_loss(student, [whole], cfg)[0]
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
