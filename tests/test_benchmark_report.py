@@ -412,3 +412,24 @@ def test_slit_crossing_reads_the_turn_at_the_wall_and_renders_it():
     res = {"rows": rows, "policies": {"teacher": "t"}, "episodes": 3, "sideways_deg": 20.0, "png": "p.png"}
     text = "\n".join(report.RENDERERS["student_slit"](res, {}))
     assert "| teacher | **0.33** / 1.00 · 0.50 sideways · 46° · 3.0 cm | **0.00** / 1.00 · never at the wall |" in text
+
+
+def test_student_curves_pool_a_names_seeds_at_the_iterations_all_of_them_have(tmp_path):
+    """Runs given one name are drawn as their mean with the range shaded, over common iterations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    sc = _load("student_curves")
+    runs = []
+    for seed, (clean, extra) in enumerate(((0.1, True), (0.3, False))):
+        rows = [{"iteration": i, "rollout_s": 60.0, "update_s": 60.0, "bc_teacher": -5.0 - seed} for i in (1, 2, 3)]
+        rows[1].update(eval_clean_success=clean, eval_success=0.5)
+        if extra:
+            rows[2].update(eval_clean_success=0.9, eval_success=0.9)  # only one seed evaluated at 3
+        f = tmp_path / f"s{seed}.jsonl"
+        f.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        runs.append(sc.curves(sc.read(f)))
+    its, mean, lo, hi = sc.pooled(runs, "clean")
+    assert its == [2] and mean[0] == pytest.approx(0.2) and (lo[0], hi[0]) == (0.1, 0.3)
+    assert runs[0]["wall"] == {1: 2.0, 2: 4.0, 3: 6.0}
+    assert sc.pooled(runs, "bc_teacher")[1].tolist() == [-5.5, -5.5, -5.5]
