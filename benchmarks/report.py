@@ -593,19 +593,19 @@ def _student_rollout_speed(r: dict, args: dict) -> list[str]:
     ]
 
 
-@renders("held_frames_speed")
-def _held_frames_speed(r: dict, args: dict) -> list[str]:
+@renders("train_step_speed")
+def _train_step_speed(r: dict, args: dict) -> list[str]:
+    vs = r["variants"]
     rows = []
     for kind, x in r["rows"].items():
         for what, label in (("train_step", "training step"), ("features", "policy-pool features (no gradients)")):
             t = x[what]
-            rows.append(
-                [kind, label, f"{t['every frame']:.3f}", f"{t['held once']:.3f}", f"{t['every frame'] / t['held once']:.2f}"]
-            )
-    return table(["model", "what", "every frame (s)", "held frames once (s)", "speed-up"], rows) + [
+            rows.append([kind, label, *[f"{t[v]:.3f}" for v in vs], f"{t[vs[0]] / t[vs[-1]]:.2f}"])
+    return table(["model", "what", *[f"{v} (s)" for v in vs], "speed-up"], rows) + [
         "",
         f"Seconds per call, best of interleaved blocks, one CPU thread, batch {r['batch']} × seq {r['seq_len']} windows of "
-        f"`{r['dataset']}` ({r['repeat_share']:.0%} of their frames repeat the step before); random weights, default sizes.",
+        f"`{r['dataset']}` ({r['repeat_share']:.0%} of their frames repeat the step before); random weights, default sizes. "
+        f"Each column adds one change to the one before; speed-up: {vs[0]} / {vs[-1]}.",
     ]
 
 
@@ -811,7 +811,7 @@ LIBS = {
     "student_slit": ("mujoco", "torch", "onnxruntime"),
     "student_table": (),
     "student_onnx_speed": ("torch", "onnxruntime"),
-    "held_frames_speed": ("torch",),
+    "train_step_speed": ("torch",),
 }
 
 

@@ -60,7 +60,10 @@ class ConvEncoder(nn.Module):
 
 
 class ConvDecoder(nn.Module):
-    """Feature (N, F) -> depth (N, H, W) in [0, 1]: the encoder mirrored with transposed convs."""
+    """Feature (N, F) -> depth (N, H, W) in [0, 1]: the encoder mirrored with transposed convs.
+
+    Its convs run channels-last: on the CPU the transposed convs' forward and backward take less time
+    so, and they are most of a training step's (benchmarks/train_step_speed.py)."""
 
     def __init__(self, feat_dim: int, encoder: ConvEncoder):
         super().__init__()
@@ -73,13 +76,14 @@ class ConvDecoder(nn.Module):
             mods.append(nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1))
             if c_out != 1:
                 mods.append(nn.SiLU())
-        self.net = nn.Sequential(*mods)
+        self.net = nn.Sequential(*mods).to(memory_format=torch.channels_last)
         self.depth_shape = encoder.depth_shape
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         lead = feat.shape[:-1]
         x = F.silu(self.fc(feat.reshape(-1, feat.shape[-1]))).reshape(-1, *self.grid)
-        return torch.sigmoid(self.net(x)).reshape(*lead, *self.depth_shape)
+        x = self.net(x.contiguous(memory_format=torch.channels_last))
+        return torch.sigmoid(x).reshape(*lead, *self.depth_shape)
 
 
 def gaussian_params(x: torch.Tensor, min_std: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
