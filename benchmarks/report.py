@@ -759,6 +759,27 @@ def _student_slit(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("student_ceil")
+def _student_ceil(r: dict, args: dict) -> list[str]:
+    def cell(s: dict) -> str:
+        head = f"**{s['clean_success']:.2f}** / {s['success']:.2f}"
+        if "median_min_clearance_m" not in s:
+            return f"{head} · never under the ceiling"
+        return (
+            f"{head} · {100 * s['median_min_clearance_m']:.1f} cm · {s['touched']:.2f} touched · "
+            f"pelvis {s['mean_pelvis_z_under']:.3f} m"
+        )
+
+    rows = [[name, *[cell(t[k]) for k in ("seen", "unseen")]] for name, t in r["rows"].items()]
+    who = "; ".join(f"{k}: {v}" for k, v in r["policies"].items())
+    return table(["policy", "seen", "unseen"], rows) + [
+        "",
+        "Cells: **clean success** / success with contacts allowed · median over episodes of the smallest clearance "
+        "between robot and ceiling · share of the episodes that got under it and touched it · mean pelvis height under "
+        f"it; {r['episodes']} Ceil scenes per split, the same for every policy. Policies: {who}. Curves: `{r['png']}`.",
+    ]
+
+
 @renders("student_onnx_speed")
 def _student_onnx_speed(r: dict, args: dict) -> list[str]:
     target = r["target_ms"]
@@ -809,6 +830,7 @@ LIBS = {
     "student_eval": ("mujoco", "torch", "onnxruntime"),
     "student_lateral": ("mujoco", "torch", "onnxruntime"),
     "student_slit": ("mujoco", "torch", "onnxruntime"),
+    "student_ceil": ("mujoco", "torch", "onnxruntime"),
     "student_table": (),
     "student_onnx_speed": ("torch", "onnxruntime"),
     "train_step_speed": ("torch",),

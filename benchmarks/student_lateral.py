@@ -120,6 +120,18 @@ def draw(ax, curves: list[dict], keys: tuple[str, str], colour: str, name: str, 
         a.plot(x, m, color=colour, lw=2.2, label=f"{name} (mean of {len(curves)})")
 
 
+def finish(fig, ax, args, clock, benchmark: str, rows: dict, meta: dict, labels: tuple[str, str, str, str], **extra) -> None:
+    """The two panels labelled (``labels``: upper y, lower y, x, title), the PNG saved to ``args.out`` and
+    the record written: what student_lateral, student_slit and student_ceil end with."""
+    ax[0].set_ylabel(labels[0])
+    ax[1].set_ylabel(labels[1])
+    ax[1].set_xlabel(labels[2])
+    ax[0].set_title(labels[3])
+    save(fig, ax, args.out)
+    res = {"rows": rows, "policies": meta, "episodes": args.episodes, **extra, "png": str(args.out)}
+    _record.write(args.results, benchmark, args, res, clock)
+
+
 def save(fig, ax, out: Path) -> None:
     """The obstacle's plane marked, a grid and the legend, written to ``out``."""
     for a in ax:
@@ -151,18 +163,13 @@ def main() -> None:
         meta[name] = desc
         draw(ax, curves, ("v_lateral", "lateral"), f"C{k}", name, (lo, hi))
         print(f"{name:16s} " + " ".join(f"{s}: {rows[name][s]}" for s in (*SPLITS, "all")))
-    ax[0].set_ylabel("lateral velocity (m/s)")
-    ax[1].set_ylabel("lateral position (m)")
-    ax[1].set_xlabel("distance past the bar along its normal (m)")
-    ax[0].set_title("Crossing Bar: lateral motion of the base (Fig. 6-7)")
-    save(fig, ax, args.out)
-    _record.write(
-        args.results,
-        "student_lateral",
-        args,
-        {"rows": rows, "policies": meta, "episodes": args.episodes, "window_m": args.window, "png": str(args.out)},
-        clock,
+    labels = (
+        "lateral velocity (m/s)",
+        "lateral position (m)",
+        "distance past the bar along its normal (m)",
+        "Crossing Bar: lateral motion of the base (Fig. 6-7)",
     )
+    finish(fig, ax, args, clock, "student_lateral", rows, meta, labels, window_m=args.window)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from student_eval import add_scene_args
-from student_lateral import draw, family_crossings, save
+from student_lateral import draw, family_crossings, finish
 
 from dwmp_data.rollout import EpisodeResult
 from dwmp_data.sim.scenes import SPLITS
@@ -89,18 +89,13 @@ def main() -> None:
         draw(ax, curves, ("heading_deg", "lateral"), f"C{k}", name, (lo, hi))
         print(f"{name:16s} " + " ".join(f"{s}: {rows[name][s]}" for s in SPLITS))
     ax[0].axhline(90.0, color="k", lw=0.8, ls=":")
-    ax[0].set_ylabel("|heading off the wall's normal| (deg; 90 = sideways)")
-    ax[1].set_ylabel("offset from the slit's centre (m)")
-    ax[1].set_xlabel("distance past the wall's centre plane along its normal (m)")
-    ax[0].set_title("Passing Narrow's slit: turn and offset of the base")
-    save(fig, ax, args.out)
-    _record.write(
-        args.results,
-        "student_slit",
-        args,
-        {"rows": rows, "policies": meta, "episodes": args.episodes, "sideways_deg": SIDEWAYS_DEG, "png": str(args.out)},
-        clock,
+    labels = (
+        "|heading off the wall's normal| (deg; 90 = sideways)",
+        "offset from the slit's centre (m)",
+        "distance past the wall's centre plane along its normal (m)",
+        "Passing Narrow's slit: turn and offset of the base",
     )
+    finish(fig, ax, args, clock, "student_slit", rows, meta, labels, sideways_deg=SIDEWAYS_DEG)
 
 
 if __name__ == "__main__":

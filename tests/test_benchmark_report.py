@@ -414,6 +414,61 @@ def test_slit_crossing_reads_the_turn_at_the_wall_and_renders_it():
     assert "| teacher | **0.33** / 1.00 · 0.50 sideways · 46° · 3.0 cm | **0.00** / 1.00 · never at the wall |" in text
 
 
+def test_ceil_clearance_is_the_distance_to_the_ceiling_and_renders(g1_assets):
+    """student_ceil's clearance is the robot's smallest geom distance to the ceiling (forward kinematics
+    of the recorded pose): the G1 standing under a ceiling, lowered below it, clears it by between the
+    gaps its geoms' centres and their bounding spheres leave; the summary and the table read it."""
+    from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+    from dwmp_data.sim.scenes import make_scene
+    from dwmp_data.spec import PRIVILEGED
+
+    ceil = _load("student_ceil")
+    scene = make_scene("ceil", "seen", 2_000_000, 0.0)
+    roof = next(x for x in scene.components if x.kind == "ceil")
+    env = G1ObstacleEnv(EnvConfig(render_depth=False))
+    obs = env.reset(scene)
+    priv = obs.privileged.copy()
+    pos = priv[PRIVILEGED.slices["base_pos_w"]]
+    pos[:2] = roof.center
+    pos[2] -= 0.4  # the standing G1 is taller than a 1.15-1.2 m underside; lowered, it is under it
+    far = obs.privileged.copy()
+
+    class Ep:
+        state = np.stack([obs.state] * 3)
+        privileged = np.stack([priv, far, far])
+
+        def __len__(self):
+            return 3
+
+    c = ceil.clearance(Ep(), scene, np.array([True, False, True]))
+    assert np.isnan(c[1]) and c[2] == ceil.FAR  # where it starts, metres away: beyond the resolved range
+    d = env.d
+    env.d.qpos[0:3] = pos
+    import mujoco
+
+    mujoco.mj_kinematics(env.m, d)
+    geoms = [g for g in env.idx.robot_geoms if env.m.geom_contype[g] or env.m.geom_conaffinity[g]]
+    centres = max(d.geom_xpos[g][2] for g in geoms)
+    spheres = max(d.geom_xpos[g][2] + env.m.geom_rbound[g] for g in geoms)
+    assert roof.params["underside"] - spheres <= c[0] <= roof.params["underside"] - centres
+    assert 0.0 < c[0] < ceil.FAR
+    curves = [
+        {"clearance": c, "under_z": np.array([0.6, np.nan, 0.7])},
+        {"clearance": np.full(3, np.nan), "under_z": np.full(3, np.nan)},
+    ]
+
+    class R:
+        clean_success, outcome = True, "success"
+
+    s = ceil.summary(curves, [R(), R()])
+    assert s["reached"] == 0.5 and s["mean_pelvis_z_under"] == pytest.approx(0.65) and s["touched"] == 0.0
+    rows = {"teacher": {"seen": s, "unseen": ceil.summary(curves[1:], [R()])}}
+    res = {"rows": rows, "policies": {"teacher": "t"}, "episodes": 2, "window_m": 1.0, "png": "p.png"}
+    text = "\n".join(report.RENDERERS["student_ceil"](res, {}))
+    cell = f"**1.00** / 1.00 · {100 * min(c[0], c[2]):.1f} cm · 0.00 touched · pelvis 0.650 m"
+    assert f"| teacher | {cell} | **1.00** / 1.00 · never under the ceiling |" in text
+
+
 def test_student_curves_pool_a_names_seeds_at_the_iterations_all_of_them_have(tmp_path):
     """Runs given one name are drawn as their mean with the range shaded, over common iterations."""
     import matplotlib

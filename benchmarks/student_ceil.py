@@ -1,0 +1,114 @@
+"""How teacher and students pass under Ceil's ceiling: the robot's clearance to it, and whether they touch.
+
+The teacher crouches (its walking policy fed a crouch posture) and passes a default ceiling with a
+few centimetres to spare; a student touches it with its torso when its crouch is shallower or
+later than the teacher's. Clean success says that it failed; this says by how much. Each policy runs
+the same Ceil scenes (seen and unseen, the policy's mean, lockstep envs); every recorded step
+within ``--window`` m of the ceiling is put back in the scene by forward kinematics, and the
+clearance is the smallest distance between a collidable robot geom and the ceiling
+(``mj_geomDistance``: negative inside it). ``u`` is the distance past the ceiling's centre plane
+along its normal. The table takes per episode the smallest clearance and the pelvis height under the
+ceiling (``|u|`` within its half depth); the PNG draws both against ``u``.
+
+    python benchmarks/student_ceil.py --student dwmp=runs/student_dwmp [--episodes 10] \\
+        [--out benchmarks/student_ceil.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import _record
+import matplotlib
+import mujoco
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from student_eval import add_scene_args, scenes
+from student_lateral import draw, family_crossings, finish
+
+from dwmp_data.collect import item_scene
+from dwmp_data.episodes import EpisodeData
+from dwmp_data.rollout import EpisodeResult
+from dwmp_data.sim.robot import ModelIndex, build_model, set_pose
+from dwmp_data.sim.scenes import SPLITS, SceneRecord
+from dwmp_data.spec import PRIVILEGED
+
+#: Distances beyond this are not resolved (m): a clearance this large is "far".
+FAR = 0.5
+
+
+def clearance(ep: EpisodeData, scene: SceneRecord, near: np.ndarray) -> np.ndarray:
+    """(T,) smallest distance between a collidable robot geom and the ceiling at the ``near`` steps
+    (NaN elsewhere), from the recorded pose by forward kinematics."""
+    m = build_model(scene)
+    d = mujoco.MjData(m)
+    idx = ModelIndex.of(m)
+    robot = [g for g in idx.robot_geoms if m.geom_contype[g] or m.geom_conaffinity[g]]
+    out = np.full(len(ep), np.nan)
+    fromto = np.zeros(6)
+    for t in np.flatnonzero(near):
+        set_pose(d, idx, ep.state[t], ep.privileged[t])
+        mujoco.mj_kinematics(m, d)
+        out[t] = min(mujoco.mj_geomDistance(m, d, int(g), int(o), FAR, fromto) for g in robot for o in idx.obstacle_geoms)
+    return out
+
+
+def summary(curves: list[dict], results: list[EpisodeResult]) -> dict:
+    under = [c for c in curves if np.isfinite(c["under_z"]).any()]
+    out = {
+        "episodes": len(curves),
+        "clean_success": float(np.mean([r.clean_success for r in results])),
+        "success": float(np.mean([r.outcome == "success" for r in results])),
+        "reached": len(under) / len(curves),
+    }
+    if under:
+        lows = np.array([np.nanmin(c["clearance"]) for c in under])
+        out.update(
+            median_min_clearance_m=float(np.median(lows)),
+            touched=float(np.mean(lows <= 0.0)),
+            mean_pelvis_z_under=float(np.mean([np.nanmean(c["under_z"]) for c in under])),
+        )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_scene_args(ap, 10, "Ceil scenes per split")
+    ap.add_argument("--window", type=float, default=1.0, help="m either side of the ceiling's centre plane measured")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/student_ceil.png"))
+    _record.add_results_arg(ap, "student_ceil")
+    args = ap.parse_args()
+    clock = _record.start()
+    items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == "ceil"]
+    fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
+    rows, meta = {}, {}
+    for k, (name, desc, eps, curves) in enumerate(family_crossings(args, "ceil", "ceil")):
+        results = [EpisodeResult.of(e.meta) for e in eps]
+        for cv, ep, it in zip(curves, eps, items):
+            scene = item_scene(it)
+            half = next(c for c in scene.components if c.kind == "ceil").half_depth
+            cv["clearance"] = clearance(ep, scene, np.abs(cv["u"]) <= args.window)
+            z = np.array([PRIVILEGED.get(p, "base_pos_w")[2] for p in ep.privileged])
+            cv["pelvis_z"], cv["under_z"] = z, np.where(np.abs(cv["u"]) <= half, z, np.nan)
+        rows[name] = {
+            split: summary([c for c, r in zip(curves, results) if r.split == split], [r for r in results if r.split == split])
+            for split in SPLITS
+        }
+        meta[name] = desc
+        draw(ax, curves, ("clearance", "pelvis_z"), f"C{k}", name, (-args.window, args.window))
+        print(f"{name:16s} " + " ".join(f"{s}: {rows[name][s]}" for s in SPLITS))
+    ax[0].axhline(0.0, color="k", lw=0.8, ls=":")
+    labels = (
+        "clearance to the ceiling (m; < 0: inside it)",
+        "pelvis height (m)",
+        "distance past the ceiling's centre plane along its normal (m)",
+        "Passing under Ceil's ceiling: clearance and pelvis height",
+    )
+    finish(fig, ax, args, clock, "student_ceil", rows, meta, labels, window_m=args.window)
+
+
+if __name__ == "__main__":
+    main()
