@@ -748,13 +748,22 @@ def _student_slit(r: dict, args: dict) -> list[str]:
             return f"{head} · never at the wall"
         return f"{head} · {s['sideways']:.2f} sideways · {s['median_turn_error_deg']:.0f}° · {100 * s['mean_offset_m']:.1f} cm"
 
+    return _per_split(
+        r,
+        cell,
+        "share of episodes crossing the wall's centre plane turned sideways (within "
+        f"{r['sideways_deg']:g}° of the teacher's 90° turn) · median turn error there · mean offset from the slit's centre "
+        f"there; {r['episodes']} Narrow scenes per split",
+    )
+
+
+def _per_split(r: dict, cell, what: str) -> list[str]:
+    """A crossing benchmark's table: a row per policy, a ``cell`` per split, and its caption."""
     rows = [[name, *[cell(t[k]) for k in ("seen", "unseen")]] for name, t in r["rows"].items()]
     who = "; ".join(f"{k}: {v}" for k, v in r["policies"].items())
     return table(["policy", "seen", "unseen"], rows) + [
         "",
-        f"Cells: **clean success** / success with contacts allowed · share of episodes crossing the wall's centre "
-        f"plane turned sideways (within {r['sideways_deg']:g}° of the teacher's 90° turn) · median turn error there · "
-        f"mean offset from the slit's centre there; {r['episodes']} Narrow scenes per split, the same for every policy. "
+        f"Cells: **clean success** / success with contacts allowed · {what}, the same for every policy. "
         f"Policies: {who}. Curves: `{r['png']}`.",
     ]
 
@@ -770,14 +779,12 @@ def _student_ceil(r: dict, args: dict) -> list[str]:
             f"pelvis {s['mean_pelvis_z_under']:.3f} m"
         )
 
-    rows = [[name, *[cell(t[k]) for k in ("seen", "unseen")]] for name, t in r["rows"].items()]
-    who = "; ".join(f"{k}: {v}" for k, v in r["policies"].items())
-    return table(["policy", "seen", "unseen"], rows) + [
-        "",
-        "Cells: **clean success** / success with contacts allowed · median over episodes of the smallest clearance "
-        "between robot and ceiling · share of the episodes that got under it and touched it · mean pelvis height under "
-        f"it; {r['episodes']} Ceil scenes per split, the same for every policy. Policies: {who}. Curves: `{r['png']}`.",
-    ]
+    return _per_split(
+        r,
+        cell,
+        "median over episodes of the smallest clearance between robot and ceiling · share of the episodes that "
+        f"got under it and touched it · mean pelvis height under it; {r['episodes']} Ceil scenes per split",
+    )
 
 
 @renders("student_onnx_speed")

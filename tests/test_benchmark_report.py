@@ -418,6 +418,8 @@ def test_ceil_clearance_is_the_distance_to_the_ceiling_and_renders(g1_assets):
     """student_ceil's clearance is the robot's smallest geom distance to the ceiling (forward kinematics
     of the recorded pose): the G1 standing under a ceiling, lowered below it, clears it by between the
     gaps its geoms' centres and their bounding spheres leave; the summary and the table read it."""
+    import mujoco
+
     from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
     from dwmp_data.sim.scenes import make_scene
     from dwmp_data.spec import PRIVILEGED
@@ -443,9 +445,7 @@ def test_ceil_clearance_is_the_distance_to_the_ceiling_and_renders(g1_assets):
     c = ceil.clearance(Ep(), scene, np.array([True, False, True]))
     assert np.isnan(c[1]) and c[2] == ceil.FAR  # where it starts, metres away: beyond the resolved range
     d = env.d
-    env.d.qpos[0:3] = pos
-    import mujoco
-
+    d.qpos[0:3] = pos
     mujoco.mj_kinematics(env.m, d)
     geoms = [g for g in env.idx.robot_geoms if env.m.geom_contype[g] or env.m.geom_conaffinity[g]]
     centres = max(d.geom_xpos[g][2] for g in geoms)
