@@ -35,6 +35,8 @@ from dwmp_data.rollout import EpisodeResult
 from dwmp_data.sim.robot import ModelIndex, build_model, set_pose
 from dwmp_data.sim.scenes import SPLITS, SceneRecord
 from dwmp_data.spec import PRIVILEGED
+from dwmp_data.teachers.planner import PlannerConfig
+from dwmp_data.teachers.teacher import TeacherConfig
 
 #: Distances beyond this are not resolved (m): a clearance this large is "far".
 FAR = 0.5
@@ -74,10 +76,25 @@ def summary(curves: list[dict], results: list[EpisodeResult]) -> dict:
     return out
 
 
+def teachers(leads: list[float]) -> dict[str, TeacherConfig]:
+    """The default teacher, and one per extra crouch lead."""
+    out = {"teacher": TeacherConfig()}
+    for lead in leads:
+        out[f"teacher@lead{lead:g}"] = TeacherConfig(planner=PlannerConfig(crouch_lead=lead))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scene_args(ap, 10, "Ceil scenes per split")
     ap.add_argument("--window", type=float, default=1.0, help="m either side of the ceiling's centre plane measured")
+    ap.add_argument(
+        "--crouch-lead",
+        type=float,
+        action="append",
+        default=[],
+        help="also run the teacher with this PlannerConfig.crouch_lead (m before the ceiling's face; repeatable)",
+    )
     ap.add_argument("--out", type=Path, default=Path("benchmarks/student_ceil.png"))
     _record.add_results_arg(ap, "student_ceil")
     args = ap.parse_args()
@@ -85,7 +102,7 @@ def main() -> None:
     items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == "ceil"]
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
-    for k, (name, desc, eps, curves) in enumerate(family_crossings(args, "ceil", "ceil")):
+    for k, (name, desc, eps, curves) in enumerate(family_crossings(args, "ceil", "ceil", teachers(args.crouch_lead))):
         results = [EpisodeResult.of(e.meta) for e in eps]
         for cv, ep, it in zip(curves, eps, items):
             scene = item_scene(it)

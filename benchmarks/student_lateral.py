@@ -15,6 +15,7 @@ gives a steadier, less swaying crossing).
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 from pathlib import Path
 
@@ -31,7 +32,7 @@ from dwmp_data.episodes import EpisodeData
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import SPLITS, SceneRecord
 from dwmp_data.spec import CONTROL_HZ, PRIVILEGED
-from dwmp_data.teachers.teacher import PrivilegedTeacher
+from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
 from dwmp_data.vec_rollout import TeacherBatchPolicy, run_episodes
 from dwmp_models.student import StudentBatchPolicy, load_student, torch_threads
 
@@ -60,20 +61,27 @@ def crossing(ep: EpisodeData, scene: SceneRecord, kind: str = "bar") -> dict[str
     return {"u": u, "lateral": lat, "v_lateral": np.gradient(lat) * CONTROL_HZ, "heading": heading}
 
 
-def family_crossings(args, family: str, kind: str):
+def family_crossings(args, family: str, kind: str, teachers: dict[str, TeacherConfig] | None = None):
     """(name, description, episodes, curves) per policy (:func:`policies`) over ``family``'s scenes of
     student_eval.py, each episode in its first ``kind`` obstacle's frame (:func:`crossing`)."""
     items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == family]
     env_cfg = EnvConfig(max_time_s=args.max_episode_s)
-    for name, (policy, desc) in policies(args).items():
+    for name, (policy, desc) in policies(args, teachers).items():
         with torch_threads(1):
             eps = run_episodes(policy, items, env_cfg, args.envs, 2)
         yield name, desc, eps, [crossing(e, item_scene(it), kind) for e, it in zip(eps, items)]
 
 
-def policies(args) -> dict:
-    """NAME -> (batch policy, description): the privileged teacher on the env's clock, then every --student."""
-    out = {"teacher": (TeacherBatchPolicy(PrivilegedTeacher, shadow=True), "privileged teacher (fastsac), on the env's clock")}
+def policies(args, teachers: dict[str, TeacherConfig] | None = None) -> dict:
+    """NAME -> (batch policy, description): the privileged teacher(s) on the env's clock (``teachers``:
+    NAME -> config; default the teacher as configured by default), then every --student."""
+    out = {
+        name: (
+            TeacherBatchPolicy(functools.partial(PrivilegedTeacher, cfg), shadow=True),
+            f"privileged teacher ({cfg.walking_policy}, crouch lead {cfg.planner.crouch_lead} m), on the env's clock",
+        )
+        for name, cfg in (teachers or {"teacher": TeacherConfig()}).items()
+    }
     for spec in args.student:
         name, _, run = spec.partition("=")
         student, norm, ck = load_student(Path(run))

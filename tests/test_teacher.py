@@ -12,6 +12,7 @@ from dwmp_data.spec import PRIVILEGED
 from dwmp_data.teachers import planner
 from dwmp_data.teachers.exploration import LEVELS, Explorer, parse_levels
 from dwmp_data.teachers.teacher import TRACK_VX, TRACK_VY, PrivilegedTeacher, TeacherConfig
+from dwmp_data.teachers.walking import CROUCH
 
 FAST = EnvConfig(render_depth=False)
 
@@ -98,3 +99,43 @@ def test_waiting_for_its_posture_the_teacher_centres_on_a_slit_only(g1_assets, f
         assert abs(v_w @ c.normal) < 1e-9 and v_w @ c.tangent < -0.01  # sideways, back to the line
     else:
         np.testing.assert_array_equal(cmd[:2], 0.0)
+
+
+def teacher_far(scene, cfg) -> bool:
+    c = scene.components[0]
+    face = float(np.asarray(c.gate[:2]) @ c.normal) - c.half_depth  # the robot starts at the origin
+    return planner.crossing_mode(c, cfg) == "crouch" and face > cfg.crouch_lead + 0.15
+
+
+def _crouch_approach(teacher, scene):
+    """Per control step before the ceiling's face: (distance to it, posture, settled, |command|)."""
+    rows = []
+
+    def on_step(obs, action, reward, info):
+        g, w = teacher.field(PRIVILEGED.get(obs.privileged, "base_pos_w")), teacher.walker
+        if g.gate == 0 and g.dist_to_face > 0:
+            rows.append((g.dist_to_face, w.posture, w.posture_settled, float(np.abs(teacher.last_command[:2]).max())))
+
+    res = run_episode(G1ObstacleEnv(FAST), teacher, scene, 0, on_step=on_step)
+    assert res.outcome == "success" and res.contact_steps == 0, res
+    return rows
+
+
+def test_the_crouch_starts_at_its_own_lead_and_ramps_in_walking(teacher):
+    """A plain crouch starts ``crouch_lead`` before the ceiling's face (earlier than other modes: a
+    student lags it) and is down before the face with (almost) no stop to wait for it, where at
+    the other modes' lead the teacher stood for about a second."""
+    cfg = teacher.cfg.planner
+    assert cfg.crouch_lead > cfg.lead and cfg.lead_for("deep_crouch") == cfg.lead == cfg.lead_for("bar")
+    # a scene that starts well before the lead (ceilings are 0.9-1.6 m ahead of the start)
+    scene = next(s for k in range(50) if teacher_far((s := make_scene("ceil", "unseen", k)), cfg))
+    rows = _crouch_approach(teacher, scene)
+    dist = np.array([r[0] for r in rows])
+    crouching = np.array([r[1] is CROUCH for r in rows])
+    assert cfg.crouch_lead - 0.05 < dist[np.argmax(crouching)] <= cfg.crouch_lead
+    settled = np.array([r[2] for r in rows]) & crouching
+    assert dist[np.argmax(settled)] > 0.3  # down well before the face
+    stood = sum(r[3] < 0.05 for r in rows)
+    late = PrivilegedTeacher(dataclasses.replace(teacher.cfg, planner=dataclasses.replace(cfg, crouch_lead=cfg.lead)))
+    stood_late = sum(r[3] < 0.05 for r in _crouch_approach(late, scene))
+    assert stood <= 15 and stood_late >= 40, (stood, stood_late)  # control steps (50 Hz): 12 and 54 measured

@@ -28,11 +28,20 @@ class PlannerConfig:
     lateral_gain: float = 2.0  # 1/m: lateral error -> lateral direction component
     max_lateral: float = 0.8  # cap on the lateral component
     lead: float = 0.8  # m before the obstacle face where its mode starts
+    #: The same for a ceiling crossed in the (plain) crouch: a student's crouch lags its teacher's by
+    #: ~0.15 m (benchmarks/student_ceil.py), so it starts earlier and ramps in while walking. Not for
+    #: the deep crouch: ramped in while walking from 1.1 m it fell 10/10 under the 1.0 m ceiling
+    #: (teacher_eval), so that one keeps ``lead`` and ramps in standing.
+    crouch_lead: float = 1.1
     exit_margin: float = 0.45  # m past the obstacle's far face where the mode ends
     sideways_slit: float = 0.6  # slits narrower than this are crossed sideways with arms tucked
     tuck_slit: float = 1.0  # slits narrower than this are crossed with arms tucked
     deep_crouch_below: float = 1.1  # ceilings lower than this need the deep crouch
     wait_centring: float = 0.1  # m off a slit's gate line beyond which waiting for a posture still centres
+
+    def lead_for(self, mode: str) -> float:
+        """How far before its near face an obstacle crossed in ``mode`` starts that mode (m)."""
+        return self.crouch_lead if mode == "crouch" else self.lead
 
 
 #: The modes that cross a slit in a posture (the robot's width matters, not only its height).
@@ -109,7 +118,7 @@ class DirectionField:
                 continue  # this gate is behind us
             lat = -g.ny * rx + g.nx * ry
             face = -s - g.half_depth
-            in_mode = face < cfg.lead
+            in_mode = face < cfg.lead_for(g.mode)
             steer = min(max(-cfg.lateral_gain * lat, -cfg.max_lateral), cfg.max_lateral)
             dx, dy = g.nx - steer * g.ny, g.ny + steer * g.nx  # normal + steer * tangent
             speed = (self.speed_for(g.mode) if in_mode else cfg.cruise_speed) / math.hypot(dx, dy)

@@ -135,7 +135,7 @@ class PrivilegedTeacher:
         yaw = yaw_of(PRIVILEGED.get(obs.privileged, "base_quat_w"))
         g = self.field(pos)
         # Prepare the next obstacle's posture while approaching it; hold still if it is not ready.
-        want = MODE_POSTURE[g.next_mode if g.dist_to_face < self.cfg.planner.lead else g.mode]
+        want = MODE_POSTURE[g.next_mode if g.dist_to_face < self.cfg.planner.lead_for(g.next_mode) else g.mode]
         self.walker.set_posture(want)
         self.mode = g.mode
         c, s = math.cos(yaw), math.sin(yaw)
