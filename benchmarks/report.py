@@ -774,16 +774,25 @@ def _student_ceil(r: dict, args: dict) -> list[str]:
         head = f"**{s['clean_success']:.2f}** / {s['success']:.2f}"
         if "median_min_clearance_m" not in s:
             return f"{head} · never under the ceiling"
-        return (
+        out = (
             f"{head} · {100 * s['median_min_clearance_m']:.1f} cm · {s['touched']:.2f} touched · "
             f"pelvis {s['mean_pelvis_z_under']:.3f} m"
         )
+        if "median_in_view_m" in s:  # recorded since 2026-12-23
+            out += f" · in view {s['median_in_view_m']:.2f} m · down {s['median_down_m']:.2f} m"
+        return out
 
+    timing = (
+        " · median distance before the ceiling's near face at which it first fills 0.5 % of the (clean) depth "
+        "image · the same where the pelvis first gets below 0.68 m (crouched; < 0: past the face)"
+        if any("median_in_view_m" in t[k] for t in r["rows"].values() for k in ("seen", "unseen"))
+        else ""
+    )
     return _per_split(
         r,
         cell,
         "median over episodes of the smallest clearance between robot and ceiling · share of the episodes that "
-        f"got under it and touched it · mean pelvis height under it; {r['episodes']} Ceil scenes per split",
+        f"got under it and touched it · mean pelvis height under it{timing}; {r['episodes']} Ceil scenes per split",
     )
 
 

@@ -8,7 +8,9 @@ within ``--window`` m of the ceiling is put back in the scene by forward kinemat
 clearance is the smallest distance between a collidable robot geom and the ceiling
 (``mj_geomDistance``: negative inside it). ``u`` is the distance past the ceiling's centre plane
 along its normal. The table takes per episode the smallest clearance and the pelvis height under the
-ceiling (``|u|`` within its half depth); the PNG draws both against ``u``.
+ceiling (``|u|`` within its half depth), and when: the distance before the near face at which the
+ceiling first comes into the depth camera's view (a student can react no earlier) and at which the
+pelvis gets down; the PNG draws clearance and pelvis height against ``u``.
 
     python benchmarks/student_ceil.py --student dwmp=runs/student_dwmp [--episodes 10] \\
         [--out benchmarks/student_ceil.png]
@@ -32,7 +34,8 @@ from student_lateral import draw, family_crossings, finish
 from dwmp_data.collect import item_scene
 from dwmp_data.episodes import EpisodeData
 from dwmp_data.rollout import EpisodeResult
-from dwmp_data.sim.robot import ModelIndex, build_model, set_pose
+from dwmp_data.sim.depth import DepthCamera, DepthConfig
+from dwmp_data.sim.robot import OBSTACLE_PREFIX, ModelIndex, build_model, build_world_model, set_pose
 from dwmp_data.sim.scenes import SPLITS, SceneRecord
 from dwmp_data.spec import PRIVILEGED
 from dwmp_data.teachers.planner import PlannerConfig
@@ -40,6 +43,11 @@ from dwmp_data.teachers.teacher import TeacherConfig
 
 #: Distances beyond this are not resolved (m): a clearance this large is "far".
 FAR = 0.5
+#: The ceiling is "in view" once this share of the depth image's pixels hits it (clean depth).
+IN_VIEW = 0.005
+#: Pelvis height (m) below which the robot counts as crouched: under the ceiling teacher and students
+#: hold 0.64-0.67 m, upright walking 0.76-0.79 m.
+DOWN_Z = 0.68
 
 
 def clearance(ep: EpisodeData, scene: SceneRecord, near: np.ndarray) -> np.ndarray:
@@ -58,6 +66,31 @@ def clearance(ep: EpisodeData, scene: SceneRecord, near: np.ndarray) -> np.ndarr
     return out
 
 
+def in_view(ep: EpisodeData, scene: SceneRecord, face: np.ndarray) -> float:
+    """The distance before the ceiling's near face (m) at which the ceiling first fills ``IN_VIEW``
+    of the depth camera's image, from the recorded pose (clean depth, every control step); NaN if never."""
+    m, world = build_model(scene), build_world_model(scene)
+    d = mujoco.MjData(m)
+    idx = ModelIndex.of(m)
+    cam = DepthCamera(world, idx.camera, DepthConfig())
+    ceiling = [g for g in range(world.ngeom) if world.geom(g).name.startswith(OBSTACLE_PREFIX)]
+    for t in np.flatnonzero(face > 0):
+        set_pose(d, idx, ep.state[t], ep.privileged[t])
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        cam.render(d)
+        if np.isin(cam.last_hits(), ceiling).mean() >= IN_VIEW:
+            return float(face[t])
+    return float("nan")
+
+
+def down_at(face: np.ndarray, z: np.ndarray) -> float:
+    """The distance before the near face (m; < 0: past it) at which the pelvis first gets below
+    ``DOWN_Z``; NaN if never."""
+    hit = np.flatnonzero((z < DOWN_Z) & (face > -2.0))
+    return float(face[hit[0]]) if len(hit) else float("nan")
+
+
 def summary(curves: list[dict], results: list[EpisodeResult]) -> dict:
     under = [c for c in curves if np.isfinite(c["under_z"]).any()]
     out = {
@@ -72,6 +105,8 @@ def summary(curves: list[dict], results: list[EpisodeResult]) -> dict:
             median_min_clearance_m=float(np.median(lows)),
             touched=float(np.mean(lows <= 0.0)),
             mean_pelvis_z_under=float(np.mean([np.nanmean(c["under_z"]) for c in under])),
+            median_in_view_m=float(np.nanmedian([c["in_view_m"] for c in under])),
+            median_down_m=float(np.nanmedian([c["down_m"] for c in under])),
         )
     return out
 
@@ -110,6 +145,8 @@ def main() -> None:
             cv["clearance"] = clearance(ep, scene, np.abs(cv["u"]) <= args.window)
             z = np.array([PRIVILEGED.get(p, "base_pos_w")[2] for p in ep.privileged])
             cv["pelvis_z"], cv["under_z"] = z, np.where(np.abs(cv["u"]) <= half, z, np.nan)
+            face = -cv["u"] - half
+            cv["in_view_m"], cv["down_m"] = in_view(ep, scene, face), down_at(face, z)
         rows[name] = {
             split: summary([c for c, r in zip(curves, results) if r.split == split], [r for r in results if r.split == split])
             for split in SPLITS

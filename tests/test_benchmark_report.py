@@ -453,8 +453,8 @@ def test_ceil_clearance_is_the_distance_to_the_ceiling_and_renders(g1_assets):
     assert roof.params["underside"] - spheres <= c[0] <= roof.params["underside"] - centres
     assert 0.0 < c[0] < ceil.FAR
     curves = [
-        {"clearance": c, "under_z": np.array([0.6, np.nan, 0.7])},
-        {"clearance": np.full(3, np.nan), "under_z": np.full(3, np.nan)},
+        {"clearance": c, "under_z": np.array([0.6, np.nan, 0.7]), "in_view_m": 1.2, "down_m": 0.5},
+        {"clearance": np.full(3, np.nan), "under_z": np.full(3, np.nan), "in_view_m": np.nan, "down_m": np.nan},
     ]
 
     class R:
@@ -465,8 +465,39 @@ def test_ceil_clearance_is_the_distance_to_the_ceiling_and_renders(g1_assets):
     rows = {"teacher": {"seen": s, "unseen": ceil.summary(curves[1:], [R()])}}
     res = {"rows": rows, "policies": {"teacher": "t"}, "episodes": 2, "window_m": 1.0, "png": "p.png"}
     text = "\n".join(report.RENDERERS["student_ceil"](res, {}))
-    cell = f"**1.00** / 1.00 · {100 * min(c[0], c[2]):.1f} cm · 0.00 touched · pelvis 0.650 m"
+    cell = f"**1.00** / 1.00 · {100 * min(c[0], c[2]):.1f} cm · 0.00 touched · pelvis 0.650 m · in view 1.20 m · down 0.50 m"
     assert f"| teacher | {cell} | **1.00** / 1.00 · never under the ceiling |" in text
+
+
+def test_the_ceiling_comes_into_view_before_its_face_and_the_crouch_is_timed(g1_assets):
+    """student_ceil's timing: the ceiling is out of the camera's view from 3.5 m and in it 0.3 m
+    before its near face (clean depth of the recorded pose); the pelvis is "down" where it first
+    gets below DOWN_Z."""
+    from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
+    from dwmp_data.sim.scenes import make_scene
+    from dwmp_data.spec import PRIVILEGED
+
+    ceil = _load("student_ceil")
+    scene = make_scene("ceil", "seen", 0, 0.0)
+    roof = scene.components[0]
+    obs = G1ObstacleEnv(EnvConfig(render_depth=False)).reset(scene)
+    poses, face = [], np.array([3.5, 0.3, -0.1])
+    for f in face:
+        p = obs.privileged.copy()
+        p[PRIVILEGED.slices["base_pos_w"]][:2] = np.asarray(roof.center) - (roof.half_depth + f) * roof.normal
+        half = roof.yaw / 2
+        p[PRIVILEGED.slices["base_quat_w"]] = [np.cos(half), 0.0, 0.0, np.sin(half)]
+        poses.append(p)
+
+    class Ep:
+        state = np.stack([obs.state] * 3)
+        privileged = np.stack(poses)
+
+    assert ceil.in_view(Ep(), scene, face) == pytest.approx(0.3)
+    assert np.isnan(ceil.in_view(Ep(), scene, np.array([3.5, -0.1, -0.2])))  # never in view before the face
+    z = np.array([0.78, 0.77, 0.70, 0.66, 0.65])
+    assert ceil.down_at(np.array([1.0, 0.8, 0.6, 0.4, 0.2]), z) == pytest.approx(0.4)
+    assert np.isnan(ceil.down_at(np.linspace(1, 0, 5), np.full(5, 0.78)))
 
 
 def test_student_curves_pool_a_names_seeds_at_the_iterations_all_of_them_have(tmp_path):

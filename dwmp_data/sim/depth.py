@@ -111,6 +111,11 @@ class DepthCamera:
         depth = np.where(self._geom >= 0, self._dist, self.cfg.far)
         return np.minimum(depth, self.cfg.far).astype(np.float32).reshape(self.cfg.height, self.cfg.width)
 
+    def last_hits(self) -> np.ndarray:
+        """(H, W) id in the world model of the geom each pixel's ray hit in the last :meth:`render`
+        (-1: none within range): which obstacle is in view, for benchmarks."""
+        return self._geom.reshape(self.cfg.height, self.cfg.width).copy()
+
     def pixel_rays(self) -> np.ndarray:
         """(H*W, 3) camera-frame directions with z = -1, for back-projecting depth to points."""
         return self._dirs_cam.copy()
