@@ -287,6 +287,13 @@ class FinetuneConfig:
     )
     batch: int = setting(32, "Windows per update.", min=1)
     seq_len: int = setting(32, "Window length T; the first --burn-in steps only warm the recurrent state.", min=2)
+    val_fraction: float = setting(
+        PretrainConfig.val_fraction,
+        "Share of D_teacher's episodes held out of behaviour cloning for Fig. 4's validation loss (by episode, "
+        "deterministically; dwmp pretrain's default holds out the same ones).",
+        min=0.0,
+        max=1.0,
+    )
     burn_in: int = setting(
         24,
         "Steps of each window that carry the recurrent state but take no loss: after 24, windowed features are within "

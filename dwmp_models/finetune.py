@@ -418,7 +418,9 @@ def finetune_student(
     if not teacher_dataset.exists():
         raise MissingError(f"--teacher-dataset {teacher_dataset} does not exist (collect one with `dwmp collect`)")
     tstore = FrameStore.open(teacher_dataset, log=log)
-    teacher = WindowSampler(tstore, seq_len=cfg.seq_len, keys=MODEL_KEYS, part="train", seed=cfg.seed)
+    teacher = WindowSampler(
+        tstore, seq_len=cfg.seq_len, keys=MODEL_KEYS, part="train", val_fraction=cfg.val_fraction, seed=cfg.seed
+    )
     val_windows = _val_windows(tstore, cfg)
     model, norm, wm_cfg = init_world_model(world_model, scfg, cfg.warmup, tstore, teacher.episodes, cfg.seed)
     data_shape = tuple(tstore.arrays[DEPTH_KEY].shape[1:3])
@@ -595,7 +597,7 @@ def _at_defaults(old, default):
 def _val_windows(store: FrameStore, cfg: FinetuneConfig) -> dict | None:
     """Fixed held-out teacher windows (evenly spaced, deterministic) for Fig. 4's validation loss."""
     try:
-        s = WindowSampler(store, seq_len=cfg.seq_len, keys=MODEL_KEYS, part="val", pad=False)
+        s = WindowSampler(store, seq_len=cfg.seq_len, keys=MODEL_KEYS, part="val", val_fraction=cfg.val_fraction, pad=False)
     except DatasetError:  # no held-out windows of this length
         return None
     ids = np.unique(np.linspace(0, len(s) - 1, min(VAL_WINDOWS, len(s))).round().astype(int))

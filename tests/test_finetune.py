@@ -28,6 +28,7 @@ TINY = FinetuneConfig(
     batch=4,
     seq_len=6,
     burn_in=2,
+    val_fraction=0.5,  # of 4 episodes: at 0.1 none may be held out (the split is by a hash of the episode)
     buffer_frames=10_000,
     max_episode_s=0.6,
     eval_every=2,
