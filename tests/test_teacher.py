@@ -101,7 +101,7 @@ def test_waiting_for_its_posture_the_teacher_centres_on_a_slit_only(g1_assets, f
         np.testing.assert_array_equal(cmd[:2], 0.0)
 
 
-def teacher_far(scene, cfg) -> bool:
+def _starts_before_the_lead(scene, cfg) -> bool:
     c = scene.components[0]
     face = float(np.asarray(c.gate[:2]) @ c.normal) - c.half_depth  # the robot starts at the origin
     return planner.crossing_mode(c, cfg) == "crouch" and face > cfg.crouch_lead + 0.15
@@ -128,7 +128,7 @@ def test_the_crouch_starts_at_its_own_lead_and_ramps_in_walking(teacher):
     cfg = teacher.cfg.planner
     assert cfg.crouch_lead > cfg.lead and cfg.lead_for("deep_crouch") == cfg.lead == cfg.lead_for("bar")
     # a scene that starts well before the lead (ceilings are 0.9-1.6 m ahead of the start)
-    scene = next(s for k in range(50) if teacher_far((s := make_scene("ceil", "unseen", k)), cfg))
+    scene = next(s for k in range(50) if _starts_before_the_lead((s := make_scene("ceil", "unseen", k)), cfg))
     rows = _crouch_approach(teacher, scene)
     dist = np.array([r[0] for r in rows])
     crouching = np.array([r[1] is CROUCH for r in rows])
