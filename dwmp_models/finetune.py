@@ -449,7 +449,7 @@ def finetune_student(
         "walking_policy": walking_policy,
         "bar_residual": bar_residual,
         "bar_search": asdict(bar_search) if bar_search is not None else None,
-        "world_model": str(world_model) if world_model else None,
+        "world_model": _resolved(world_model),
     }
 
     start, history, best = 0, [], None
@@ -614,6 +614,11 @@ def _set_rng(st: dict, teacher: WindowSampler, buffer: ReplayBuffer) -> None:
     buffer.rng.bit_generator.state = st["buffer"]
 
 
+def _resolved(path: Path | str | None) -> str | None:
+    """A path setting as an absolute path: `runs/wm` and `/work/runs/wm` are one world model to --resume."""
+    return str(Path(path).resolve()) if path else None
+
+
 def _load_resume(path: Path, settings: dict, identity: str) -> dict:
     from dwmp_models.checkpoint import read_checkpoint
 
@@ -621,6 +626,7 @@ def _load_resume(path: Path, settings: dict, identity: str) -> dict:
     # a setting added after the run started is compared at its default (what the run did without it)
     defaults = {"finetune": asdict(FinetuneConfig()), "student": asdict(StudentConfig()), "env": _env_dict(EnvConfig())}
     old = {k: _at_defaults(v, defaults.get(k)) for k, v in ck["settings"].items()}
+    old["world_model"] = _resolved(old.get("world_model"))  # runs before 2026-12-23 kept it as typed
     diff = {}
     for k, v in settings.items():
         if k == "finetune":

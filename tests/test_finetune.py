@@ -4,7 +4,10 @@ the student dataset, world-model adaptation with frozen transitions, evaluation,
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -254,6 +257,16 @@ def test_resume_refuses_changed_settings_and_accepts_ones_added_since(tiny_datas
     torch.save(ck, out / "last.pt")
     summary = _run(tiny_dataset, tiny_wm, out, replace(one, iterations=2, bc_warmup_steps=99), resume=True)
     assert summary["iteration"] == 2
+    # the world model named by another spelling of its path is the same world model
+    ck = torch.load(out / "last.pt", weights_only=False)
+    assert ck["settings"]["world_model"] == str(Path(tiny_wm).resolve())
+    ck["settings"]["world_model"] = os.path.relpath(tiny_wm)  # as typed by a run started before paths were resolved
+    torch.save(ck, out / "last.pt")
+    summary = _run(tiny_dataset, os.path.relpath(tiny_wm), out, replace(one, iterations=3), resume=True)
+    assert summary["iteration"] == 3
+    shutil.copytree(tiny_wm, tmp_path / "another_wm")
+    with pytest.raises(CheckpointError, match="world_model"):
+        _run(tiny_dataset, tmp_path / "another_wm", out, replace(one, iterations=4), resume=True)
 
 
 def test_a_searching_teacher_labels_the_students_states(tiny_dataset, tiny_wm, tmp_path):
