@@ -28,7 +28,7 @@ import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-from student_eval import add_scene_args, scenes
+from student_eval import add_scene_args
 from student_lateral import draw, family_crossings, finish
 
 from dwmp_data.collect import item_scene
@@ -121,7 +121,7 @@ def teachers(leads: list[float]) -> dict[str, TeacherConfig]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_scene_args(ap, 10, "Ceil scenes per split")
+    add_scene_args(ap, 10, "Ceil scenes per split", pooled=True)
     ap.add_argument("--window", type=float, default=1.0, help="m either side of the ceiling's centre plane measured")
     ap.add_argument(
         "--crouch-lead",
@@ -134,10 +134,9 @@ def main() -> None:
     _record.add_results_arg(ap, "student_ceil")
     args = ap.parse_args()
     clock = _record.start()
-    items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == "ceil"]
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
-    for k, (name, desc, eps, curves) in enumerate(family_crossings(args, "ceil", "ceil", teachers(args.crouch_lead))):
+    for k, (name, desc, eps, curves, items) in enumerate(family_crossings(args, "ceil", "ceil", teachers(args.crouch_lead))):
         results = [EpisodeResult.of(e.meta) for e in eps]
         for cv, ep, it in zip(curves, eps, items):
             scene = item_scene(it)

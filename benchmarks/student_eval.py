@@ -110,9 +110,13 @@ def table_of(results: list[EpisodeResult]) -> dict:
     return {split: summarise([r for r in results if r.split == split]) for split in SPLITS}
 
 
-def add_scene_args(ap, episodes: int, what: str) -> None:
-    """The students and the scenes they are compared on (this script's and student_lateral's)."""
-    ap.add_argument("--student", action="append", default=[], help="NAME=RUN_DIR (repeatable)")
+def add_scene_args(ap, episodes: int, what: str, pooled: bool = False) -> None:
+    """The students and the scenes they are compared on (this script's and student_lateral's; ``pooled``:
+    a name may hold several runs, its seeds)."""
+    student = (
+        "NAME=RUN_DIR[,RUN_DIR...] (repeatable; several runs: one row's seeds, pooled)" if pooled else "NAME=RUN_DIR (repeatable)"
+    )
+    ap.add_argument("--student", action="append", default=[], help=student)
     ap.add_argument("--episodes", type=int, default=episodes, help=what)
     ap.add_argument("--seed", type=int, default=2_000_000)
     ap.add_argument("--difficulty", type=float, default=0.0)

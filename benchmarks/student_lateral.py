@@ -10,6 +10,8 @@ gives a steadier, less swaying crossing).
 
     python benchmarks/student_lateral.py --student dwmp=runs/student_dwmp --student dwmp-nokoopman=runs/student_nokoop \\
         [--episodes 10] [--out benchmarks/student_lateral.png]
+
+``--student NAME=RUN_A,RUN_B,RUN_C`` pools a row's seeds under one name (each seed on the same scenes).
 """
 
 from __future__ import annotations
@@ -62,31 +64,39 @@ def crossing(ep: EpisodeData, scene: SceneRecord, kind: str = "bar") -> dict[str
 
 
 def family_crossings(args, family: str, kind: str, teachers: dict[str, TeacherConfig] | None = None):
-    """(name, description, episodes, curves) per policy (:func:`policies`) over ``family``'s scenes of
-    student_eval.py, each episode in its first ``kind`` obstacle's frame (:func:`crossing`)."""
+    """(name, description, episodes, curves, items) per policy (:func:`policies`) over ``family``'s
+    scenes of student_eval.py, each episode in its first ``kind`` obstacle's frame (:func:`crossing`);
+    a name with several runs (seeds) has every run's episodes on the same scenes, ``items`` aligned."""
     items = [it for it in scenes(args.episodes, args.seed, args.difficulty) if it.family == family]
     env_cfg = EnvConfig(max_time_s=args.max_episode_s)
-    for name, (policy, desc) in policies(args, teachers).items():
-        with torch_threads(1):
-            eps = run_episodes(policy, items, env_cfg, args.envs, 2)
-        yield name, desc, eps, [crossing(e, item_scene(it), kind) for e, it in zip(eps, items)]
+    for name, (batch_policies, desc) in policies(args, teachers).items():
+        eps = []
+        for policy in batch_policies:
+            with torch_threads(1):
+                eps += run_episodes(policy, items, env_cfg, args.envs, 2)
+        run_items = items * len(batch_policies)
+        yield name, desc, eps, [crossing(e, item_scene(it), kind) for e, it in zip(eps, run_items)], run_items
 
 
 def policies(args, teachers: dict[str, TeacherConfig] | None = None) -> dict:
-    """NAME -> (batch policy, description): the privileged teacher(s) on the env's clock (``teachers``:
-    NAME -> config; default the teacher as configured by default), then every --student."""
+    """NAME -> (batch policies, description): the privileged teacher(s) on the env's clock (``teachers``:
+    NAME -> config; default the teacher as configured by default), then every --student
+    NAME=RUN[,RUN...] (several runs: the seeds of one row, pooled under its name)."""
     out = {
         name: (
-            TeacherBatchPolicy(functools.partial(PrivilegedTeacher, cfg), shadow=True),
+            [TeacherBatchPolicy(functools.partial(PrivilegedTeacher, cfg), shadow=True)],
             f"privileged teacher ({cfg.walking_policy}, crouch lead {cfg.planner.crouch_lead} m), on the env's clock",
         )
         for name, cfg in (teachers or {"teacher": TeacherConfig()}).items()
     }
     for spec in args.student:
-        name, _, run = spec.partition("=")
-        student, norm, ck = load_student(Path(run))
-        desc = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})"
-        out[name] = (StudentBatchPolicy(student, norm, args.envs, engine=args.engine), desc)
+        name, _, runs = spec.partition("=")
+        batch_policies, descs = [], []
+        for run in runs.split(","):
+            student, norm, ck = load_student(Path(run))
+            descs.append(f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})")
+            batch_policies.append(StudentBatchPolicy(student, norm, args.envs, engine=args.engine))
+        out[name] = (batch_policies, "; ".join(descs))
     return out
 
 
@@ -153,7 +163,7 @@ def save(fig, ax, out: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_scene_args(ap, 10, "Bar scenes per split")
+    add_scene_args(ap, 10, "Bar scenes per split", pooled=True)
     ap.add_argument("--window", type=float, default=0.5, help="metres either side of the bar the summary covers")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/student_lateral.png"))
     _record.add_results_arg(ap, "student_lateral")
@@ -164,7 +174,7 @@ def main() -> None:
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
     lo, hi = -1.5, 1.0
-    for k, (name, desc, eps, curves) in enumerate(family_crossings(args, "bar", "bar")):
+    for k, (name, desc, eps, curves, _) in enumerate(family_crossings(args, "bar", "bar")):
         rows[name] = {split: summary([c for c, e in zip(curves, eps) if e.meta.split == split], args.window) for split in SPLITS}
         rows[name]["all"] = summary(curves, args.window)
         rows[name]["success"] = float(np.mean([e.meta.outcome == "success" for e in eps]))

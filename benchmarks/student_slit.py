@@ -68,7 +68,7 @@ def summary(crossings: list[dict | None], results: list[EpisodeResult]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_scene_args(ap, 10, "Narrow scenes per split")
+    add_scene_args(ap, 10, "Narrow scenes per split", pooled=True)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/student_slit.png"))
     _record.add_results_arg(ap, "student_slit")
     args = ap.parse_args()
@@ -76,7 +76,7 @@ def main() -> None:
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
     lo, hi = -1.5, 1.0
-    for k, (name, desc, eps, curves) in enumerate(family_crossings(args, "narrow", "narrow")):
+    for k, (name, desc, eps, curves, _) in enumerate(family_crossings(args, "narrow", "narrow")):
         results = [EpisodeResult.of(e.meta) for e in eps]
         walls = [at_wall(c) for c in curves]
         rows[name] = {
