@@ -224,14 +224,25 @@ class EvalConfig:
 
 
 # ---------------------------------------------------------------- Phase 2: the student
-REPRESENTATIONS = ("dwmp", "dwmp-nokoopman", "dreamer", "vae", "raw")
+REPRESENTATIONS = ("dwmp", "dwmp-nokoopman", "dreamer", "dreamer-prop", "vae", "raw")
 #: What runs the student's step in lockstep rollouts (training and evaluation): its exported ONNX
 #: graph in onnxruntime (the deployed artifact; ~2.3x faster at 16 envs) or torch itself.
 ENGINES = ("onnx", "torch")
 #: What beta-NLL's std weight is taken over (Student.step_nll): each joint's own, or a step's mean.
 NLL_BETA_PER = ("joint", "step")
 #: The world-model kind each representation reads its features from (raw: none, trained end to end).
-REPRESENTATION_MODEL = {"dwmp": "dwmp", "dwmp-nokoopman": "dwmp", "dreamer": "dreamer", "vae": "vae", "raw": None}
+REPRESENTATION_MODEL = {
+    "dwmp": "dwmp",
+    "dwmp-nokoopman": "dwmp",
+    "dreamer": "dreamer",
+    "dreamer-prop": "dreamer",
+    "vae": "vae",
+    "raw": None,
+}
+#: The representations that put the normalised proprioception itself beside a world model's visual
+#: features (vae's own features already hold it): the ablation without z^prop, and the Dreamer
+#: baseline read as a perception model, as vae and raw are.
+PROP_BESIDE = frozenset({"dwmp-nokoopman", "dreamer-prop"})
 
 
 @dataclass(frozen=True)
@@ -241,7 +252,8 @@ class StudentConfig:
     representation: str = setting(
         "dwmp",
         "Policy input: dwmp ([z_prop, z_vis], Eq. policy_input) | dwmp-nokoopman (raw proprioception + z_vis) | "
-        "dreamer | vae (the baselines' features) | raw (proprioception + a conv depth encoder trained end to end).",
+        "dreamer (the Dreamer baseline's [z, h]) | dreamer-prop (raw proprioception + [z, h]) | vae (raw proprioception + "
+        "the frame VAE's latent) | raw (proprioception + a conv depth encoder trained end to end).",
     )
     hidden: int = setting(256, "Width of the policy MLP.", min=8)
     layers: int = setting(2, "Hidden layers of the policy MLP.", min=1)

@@ -11,8 +11,10 @@ Nothing privileged reaches any of them (``Observation.privileged`` and ``.scene`
 
 - ``dwmp``: the dual world model's features, ``dwmp-nokoopman``: the same with z^prop replaced by the
   normalised proprioception (the paper's Fig. 6-7 ablation), ``dreamer`` / ``vae``: the baselines'
-  features. Their features are detached from the policy loss: the world model's encoders adapt by
-  its own loss on student data (Algorithm 1, line 5).
+  features, ``dreamer-prop``: the Dreamer baseline's [z, h] beside the normalised proprioception, as
+  vae's and raw's inputs hold it (its [z, h] alone carry the joint state too coarsely for cloning:
+  benchmarks/RESULTS.md, the Dreamer row). Their features are detached from the policy loss: the
+  world model's encoders adapt by its own loss on student data (Algorithm 1, line 5).
 - ``raw``: direct distillation, proprioception beside a conv depth embedding trained end to end by
   the policy loss, no world model.
 
@@ -38,7 +40,7 @@ from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, DEPTH_SHAPE, STATE, wire_signature
 from dwmp_models.batch import ACTION_DIM, NORM_CLIP, PROP_DIM, Batch, Normalizer, depth_unit
 from dwmp_models.checkpoint import CheckpointError, read_checkpoint
-from dwmp_models.config import ENGINES, NLL_BETA_PER, StudentConfig, WorldModelConfig, check_choice
+from dwmp_models.config import ENGINES, NLL_BETA_PER, PROP_BESIDE, StudentConfig, WorldModelConfig, check_choice
 from dwmp_models.factory import build_world_model
 from dwmp_models.layers import ConvEncoder, gaussian_params, masked_mean, mlp
 from dwmp_models.world_model import State, WorldModel
@@ -81,14 +83,14 @@ class Representation(nn.Module, abc.ABC):
 
 
 class WorldModelFeatures(Representation):
-    """A world model's policy input (its ``encode_step`` / ``window_features``), or, with
-    ``drop_koopman``, the dual model's z^vis beside the normalised proprioception instead of z^prop."""
+    """A world model's policy input (its ``encode_step`` / ``window_features``); ``drop_koopman``: without
+    the dual model's z^prop; ``prop_beside``: the normalised proprioception put in front."""
 
-    def __init__(self, model: WorldModel, drop_koopman: bool = False):
+    def __init__(self, model: WorldModel, drop_koopman: bool = False, prop_beside: bool = False):
         super().__init__()
         assert not drop_koopman or model.kind == "dwmp", "dwmp-nokoopman reads a dwmp world model"
         self.model = model
-        self.drop_koopman = drop_koopman
+        self.prop_beside = prop_beside
         self._d_k = model.koopman.latent_dim if drop_koopman else 0
 
     @property
@@ -97,13 +99,14 @@ class WorldModelFeatures(Representation):
 
     @property
     def feature_dim(self) -> int:
-        return self.model.feature_dim - self._d_k + (PROP_DIM if self.drop_koopman else 0)
+        return self.model.feature_dim - self._d_k + (PROP_DIM if self.prop_beside else 0)
 
     def initial_state(self, batch: int, device=None) -> State:
         return self.model.initial_state(batch, device)
 
     def _swap(self, x: torch.Tensor, prop: torch.Tensor) -> torch.Tensor:
-        return torch.cat([prop, x[..., self._d_k :]], -1) if self.drop_koopman else x
+        x = x[..., self._d_k :]
+        return torch.cat([prop, x], -1) if self.prop_beside else x
 
     def embedding(self, depth):
         return self.model.depth_embedding(depth)
@@ -363,7 +366,8 @@ def build_student(cfg: StudentConfig, model: WorldModel | None, channels: tuple[
         assert model is None, "the raw representation has no world model"
         return Student(cfg, RawFeatures(cfg, channels, depth_shape))
     assert model is not None and model.kind == cfg.model_kind, f"{cfg.representation} reads a {cfg.model_kind} model"
-    return Student(cfg, WorldModelFeatures(model, drop_koopman=cfg.representation == "dwmp-nokoopman"))
+    rep = cfg.representation
+    return Student(cfg, WorldModelFeatures(model, drop_koopman=rep == "dwmp-nokoopman", prop_beside=rep in PROP_BESIDE))
 
 
 STUDENT_FORMAT = "dwmp-student-v1"

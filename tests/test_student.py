@@ -97,6 +97,20 @@ def test_windowed_features_equal_the_online_steps(representation):
             torch.testing.assert_close(x, xs[:, t], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("representation,base", [("dreamer-prop", "dreamer"), ("dwmp-nokoopman", "dwmp")])
+def test_proprioception_beside_a_world_models_features(representation, base):
+    """dreamer-prop is the Dreamer baseline's [z, h] with the normalised proprioception in front;
+    dwmp-nokoopman the dual model's z^vis with it in z^prop's place (the same weights underneath)."""
+    with_prop, plain = _student(representation), _student(base)
+    b = make_batch(2, 6, depth_shape=(16, 16), seed=2, norm=make_normalizer(seed=1))
+    with torch.no_grad():
+        x, ref = with_prop.representation.windows(b), plain.representation.windows(b)
+    dropped = plain.representation.model.koopman.latent_dim if base == "dwmp" else 0
+    assert x.shape[-1] == with_prop.representation.feature_dim == b.prop.shape[-1] + ref.shape[-1] - dropped
+    torch.testing.assert_close(x[..., : b.prop.shape[-1]], b.prop)
+    torch.testing.assert_close(x[..., b.prop.shape[-1] :], ref[..., dropped:])
+
+
 def test_the_student_never_reads_privileged_information():
     """Scrambling the privileged vector and the scene record changes no action of any representation."""
     ep = make_episode(10, seed=4, depth_shape=(16, 16))
