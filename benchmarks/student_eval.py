@@ -94,6 +94,12 @@ def iterations_run(run: Path) -> int | None:
     return json.loads(lines[-1])["iteration"] if lines else None
 
 
+def checkpoint_label(run: str, ck: dict) -> str:
+    """Which checkpoint of a run was loaded: a run directory's best.pt, or the file given (e.g. last.pt)."""
+    which = "best checkpoint" if Path(run).is_dir() else Path(run).name
+    return f"{which}: iteration {ck['iteration']}"
+
+
 def keep_metrics(run: Path, name: str, seed: int) -> str | None:
     """A copy of the run's per-iteration metrics beside the results (student_curves.py reads it):
     the run directory does not outlive the machine it trained on."""
@@ -160,7 +166,7 @@ def main() -> None:
         touched[name] = contact_summary(res)
         done, planned = iterations_run(Path(run)), ck["settings"]["finetune"]["iterations"]
         stopped = f", stopped after {done} of {planned} iterations" if done is not None and done < planned else ""
-        meta[name] = f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']}{stopped})"
+        meta[name] = f"{run} ({student.cfg.representation}, {checkpoint_label(run, ck)}{stopped})"
         runs[name] = {**run_record(run, ck, student.cfg.representation), "engine": args.engine}
         runs[name]["metrics"] = keep_metrics(Path(run), name, runs[name]["seed"])
     for name, t in rows.items():

@@ -27,7 +27,7 @@ import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-from student_eval import add_scene_args, scenes
+from student_eval import add_scene_args, checkpoint_label, scenes
 
 from dwmp_data.collect import item_scene
 from dwmp_data.episodes import EpisodeData
@@ -94,7 +94,7 @@ def policies(args, teachers: dict[str, TeacherConfig] | None = None) -> dict:
         batch_policies, descs = [], []
         for run in runs.split(","):
             student, norm, ck = load_student(Path(run))
-            descs.append(f"{run} ({student.cfg.representation}, best checkpoint: iteration {ck['iteration']})")
+            descs.append(f"{run} ({student.cfg.representation}, {checkpoint_label(run, ck)})")
             batch_policies.append(StudentBatchPolicy(student, norm, args.envs, engine=args.engine))
         out[name] = (batch_policies, "; ".join(descs))
     return out
