@@ -356,6 +356,11 @@ class FinetuneConfig:
     max_episode_s: float = setting(30.0, "Episode time limit in seconds (training and evaluation).", min=0.1)
     eval_every: int = setting(10, "Evaluate on every family, seen and unseen, every N iterations (and at the end).", min=1)
     eval_episodes: int = setting(4, "Evaluation episodes per family and split.", min=1)
+    keep_evals: bool = setting(
+        True,
+        "Keep every evaluated iteration's checkpoint as OUT/evals/itNNNN.pt (~8 MB each): best.pt is chosen on "
+        "--eval-episodes a cell, too few to rank close iterations, so a longer evaluation can choose afterwards.",
+    )
     seed: int = setting(0, "Seed for weights, batches and the scene plan (same seed, same run).", min=0)
     device: str = setting("cpu", "cpu | cuda (the networks; the simulation runs on the CPU).")
     engine: str = setting(

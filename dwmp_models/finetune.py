@@ -82,9 +82,10 @@ from dwmp_models.student import BEST, LAST, STUDENT_FORMAT, Student, StudentBatc
 EVAL_SEED = 1_000_000
 #: Settings a resumed run may change; anything else must match the checkpoint. (The warm start is
 #: done before the first checkpoint, so its length cannot change what a resumed run does.)
-RESUMABLE = frozenset({"iterations", "eval_every", "threads", "device", "bc_warmup_steps", "engine"})
+RESUMABLE = frozenset({"iterations", "eval_every", "threads", "device", "bc_warmup_steps", "engine", "keep_evals"})
 VAL_WINDOWS = 32
 METRICS = "metrics.jsonl"
+EVALS = "evals"  # every evaluated iteration's checkpoint (FinetuneConfig.keep_evals)
 
 
 # ---------------------------------------------------------------- line 1
@@ -555,6 +556,8 @@ def finetune_student(
                 if best is None or (score, loose) > (best["clean_success"], best.get("success", 0.0)):
                     best = {"iteration": it, "clean_success": score, "success": loose, "eval": res}
                     checkpoint(it, out / BEST)
+                if cfg.keep_evals:
+                    checkpoint(it, out / EVALS / f"it{it:04d}.pt")
                 summary_eval = res
             with open(out / METRICS, "a") as f:
                 f.write(json.dumps(row, sort_keys=True) + "\n")

@@ -97,6 +97,11 @@ def test_finetune_runs_algorithm_1_and_keeps_the_transitions_frozen(tiny_dataset
         assert np.isfinite(r["rl_awr"]) and np.isfinite(r["critic_loss"]) and 0 < r["awr_weight"] <= TINY.awr_max_weight
     ev = summary["best"]["eval"]
     assert set(ev) == {"seen", "unseen"} and set(ev["seen"]) == set(FAMILIES)
+    # every evaluated iteration's checkpoint is kept, for a longer evaluation to choose among
+    kept, _, ck = load_student(out / "evals" / "it0002.pt")
+    assert sorted(p.name for p in (out / "evals").iterdir()) == ["it0002.pt"] and ck["iteration"] == 2
+    best, _, _ = load_student(out, "best")
+    assert all(torch.equal(p, q) for p, q in zip(kept.state_dict().values(), best.state_dict().values()))
     # the student's episodes are a LeRobot dataset with the teacher's labels beside the executed actions
     ds = out / "student_dataset"
     info = read_info(ds)
