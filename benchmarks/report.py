@@ -746,14 +746,26 @@ def _student_slit(r: dict, args: dict) -> list[str]:
         head = f"**{s['clean_success']:.2f}** / {s['success']:.2f}"
         if "sideways" not in s:
             return f"{head} · never at the wall"
-        return f"{head} · {s['sideways']:.2f} sideways · {s['median_turn_error_deg']:.0f}° · {100 * s['mean_offset_m']:.1f} cm"
+        turned = s.get("median_turned_m", "absent")  # absent: results from before it was measured
+        at = "" if turned == "absent" else " · never turned" if turned is None else f" · turned {turned:.2f} m before"
+        return (
+            f"{head} · {s['sideways']:.2f} sideways · {s['median_turn_error_deg']:.0f}° · {100 * s['mean_offset_m']:.1f} cm{at}"
+        )
 
+    turned = any("median_turned_m" in t[k] for t in r["rows"].values() for k in ("seen", "unseen"))
     return _per_split(
         r,
         cell,
         "share of episodes crossing the wall's centre plane turned sideways (within "
         f"{r['sideways_deg']:g}° of the teacher's 90° turn) · median turn error there · mean offset from the slit's centre "
-        f"there; {r['episodes']} Narrow scenes per split",
+        "there"
+        + (
+            f" · median distance before the wall's centre plane at which the heading first came within {r['sideways_deg']:g}° "
+            "of sideways"
+            if turned
+            else ""
+        )
+        + f"; {r['episodes']} Narrow scenes per split",
     )
 
 

@@ -85,7 +85,8 @@ def policies(args, teachers: dict[str, TeacherConfig] | None = None) -> dict:
     out = {
         name: (
             [TeacherBatchPolicy(functools.partial(PrivilegedTeacher, cfg), shadow=True)],
-            f"privileged teacher ({cfg.walking_policy}, crouch lead {cfg.planner.crouch_lead} m), on the env's clock",
+            f"privileged teacher ({cfg.walking_policy}, crouch lead {cfg.planner.crouch_lead} m, sideways lead "
+            f"{cfg.planner.sideways_lead} m), on the env's clock",
         )
         for name, cfg in (teachers or {"teacher": TeacherConfig()}).items()
     }

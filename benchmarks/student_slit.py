@@ -9,7 +9,8 @@ all. Clean success says that it failed; this says how. Each policy runs the same
 distance past the wall's centre plane along its normal, ``lateral`` the offset from the slit's
 centre along the wall, ``heading`` the base's yaw off the normal. At the step the base crosses the
 wall's centre plane the table takes the turn error (degrees off sideways, 0 = the teacher's pose)
-and the offset; the PNG draws the heading and the offset against ``u``.
+and the offset, and where the turn was done (the distance before that plane at which the heading
+first came within 20 degrees of sideways); the PNG draws the heading and the offset against ``u``.
 
     python benchmarks/student_slit.py --student dwmp=runs/student_dwmp [--episodes 10] \\
         [--out benchmarks/student_slit.png]
@@ -32,6 +33,8 @@ from student_lateral import draw, family_crossings, finish
 
 from dwmp_data.rollout import EpisodeResult
 from dwmp_data.sim.scenes import SPLITS
+from dwmp_data.teachers.planner import PlannerConfig
+from dwmp_data.teachers.teacher import TeacherConfig
 
 #: A crossing counts as sideways within this many degrees of the teacher's 90-degree turn.
 SIDEWAYS_DEG = 20.0
@@ -44,8 +47,13 @@ def at_wall(curve: dict[str, np.ndarray]) -> dict | None:
     if not len(past):
         return None
     i = int(past[0])
-    turn = abs(90.0 - abs(math.degrees(float(curve["heading"][i]))))
-    return {"turn_error_deg": turn, "offset_m": abs(float(curve["lateral"][i]))}
+    errors = np.abs(90.0 - np.degrees(np.abs(curve["heading"][: i + 1])))
+    turned = np.flatnonzero(errors <= SIDEWAYS_DEG)
+    return {
+        "turn_error_deg": float(errors[i]),
+        "offset_m": abs(float(curve["lateral"][i])),
+        "turned_m": -float(curve["u"][turned[0]]) if len(turned) else math.nan,
+    }
 
 
 def summary(crossings: list[dict | None], results: list[EpisodeResult]) -> dict:
@@ -63,12 +71,21 @@ def summary(crossings: list[dict | None], results: list[EpisodeResult]) -> dict:
             median_turn_error_deg=float(np.median(turn)),
             mean_offset_m=float(np.mean([c["offset_m"] for c in reached])),
         )
+        turned = [c["turned_m"] for c in reached if not math.isnan(c["turned_m"])]
+        out["median_turned_m"] = float(np.median(turned)) if turned else None
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scene_args(ap, 10, "Narrow scenes per split", pooled=True)
+    ap.add_argument(
+        "--sideways-lead",
+        type=float,
+        action="append",
+        default=[],
+        help="also run the teacher with this PlannerConfig.sideways_lead (m before the wall's face; repeatable)",
+    )
     ap.add_argument("--out", type=Path, default=Path("benchmarks/student_slit.png"))
     _record.add_results_arg(ap, "student_slit")
     args = ap.parse_args()
@@ -76,7 +93,10 @@ def main() -> None:
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
     lo, hi = -1.5, 1.0
-    for k, (name, desc, eps, curves, _) in enumerate(family_crossings(args, "narrow", "narrow")):
+    leads = {f"teacher@side{x:g}": TeacherConfig(planner=PlannerConfig(sideways_lead=x)) for x in args.sideways_lead}
+    for k, (name, desc, eps, curves, _) in enumerate(
+        family_crossings(args, "narrow", "narrow", {"teacher": TeacherConfig(), **leads})
+    ):
         results = [EpisodeResult.of(e.meta) for e in eps]
         walls = [at_wall(c) for c in curves]
         rows[name] = {

@@ -139,3 +139,21 @@ def test_the_crouch_starts_at_its_own_lead_and_ramps_in_walking(teacher):
     late = PrivilegedTeacher(dataclasses.replace(teacher.cfg, planner=dataclasses.replace(cfg, crouch_lead=cfg.lead)))
     stood_late = sum(r[3] < 0.05 for r in _crouch_approach(late, scene))
     assert stood <= 15 and stood_late >= 40, (stood, stood_late)  # control steps (50 Hz): 12 and 54 measured
+
+
+@pytest.mark.parametrize("lead", [0.8, 1.2])
+def test_a_sideways_slit_is_turned_for_at_its_own_lead(lead):
+    """The field's sideways mode (turned 90 degrees off the slit's normal) starts ``sideways_lead``
+    before the wall's face: a student turns late, so its teacher may turn earlier."""
+    cfg = planner.PlannerConfig(sideways_lead=lead)
+    scene = next(
+        s for k in range(50) if planner.crossing_mode((s := make_scene("narrow", "seen", k)).components[0], cfg) == "sideways"
+    )
+    c = scene.components[0]
+    field = planner.DirectionField(scene, cfg)
+    gate, n = np.asarray(c.gate[:2], float), np.asarray(c.normal, float)
+    for face in (lead + 0.05, lead - 0.05):
+        g = field(gate - (c.half_depth + face) * n)  # on the gate line, ``face`` before the wall
+        assert g.gate == 0 and g.dist_to_face == pytest.approx(face) and g.next_mode == "sideways"
+        assert g.mode == ("sideways" if face < lead else "upright"), (face, g)
+        assert abs(abs(planner._wrap(g.heading - c.yaw)) - (np.pi / 2 if face < lead else 0.0)) < 1e-9

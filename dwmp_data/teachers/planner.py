@@ -33,6 +33,9 @@ class PlannerConfig:
     #: the deep crouch: ramped in while walking from 1.1 m it fell 10/10 under the 1.0 m ceiling
     #: (teacher_eval), so that one keeps ``lead`` and ramps in standing.
     crouch_lead: float = 1.1
+    #: The same for a slit crossed sideways: the 90° turn is what a student does late (its heading at
+    #: the wall is off by 10-25° in half of the crossings, benchmarks/student_slit.py).
+    sideways_lead: float = 0.8
     exit_margin: float = 0.45  # m past the obstacle's far face where the mode ends
     sideways_slit: float = 0.6  # slits narrower than this are crossed sideways with arms tucked
     tuck_slit: float = 1.0  # slits narrower than this are crossed with arms tucked
@@ -41,7 +44,7 @@ class PlannerConfig:
 
     def lead_for(self, mode: str) -> float:
         """How far before its near face an obstacle crossed in ``mode`` starts that mode (m)."""
-        return self.crouch_lead if mode == "crouch" else self.lead
+        return {"crouch": self.crouch_lead, "sideways": self.sideways_lead}.get(mode, self.lead)
 
 
 #: The modes that cross a slit in a posture (the robot's width matters, not only its height).
