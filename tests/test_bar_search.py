@@ -15,7 +15,7 @@ from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import make_scene
 from dwmp_data.spec import PRIVILEGED, STATE
 from dwmp_data.teachers.bar_residual import ACTION
-from dwmp_data.teachers.bar_search import CONTACT_COST
+from dwmp_data.teachers.bar_search import CONTACT_COST, FALL_COST
 from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
 
 NO_DEPTH = EnvConfig(render_depth=False)
@@ -30,14 +30,24 @@ def test_a_world_restored_from_an_observation_steps_like_the_original(g1_assets)
     twin.reset(scene, 4)
     for _ in range(60):  # walking, mid-stride
         obs, *_ = env.step(teacher.act(obs), teacher.gait_phase)
-    back = twin.restore(obs)
+    exact = G1ObstacleEnv(NO_DEPTH)
+    exact.reset(scene, 4)
+    twin_obs, exact_obs = twin.restore(dataclasses.replace(obs, sim=None)), exact.restore(obs)
+    back = twin_obs
     np.testing.assert_allclose(back.state, obs.state, atol=1e-6)
     np.testing.assert_allclose(back.privileged, obs.privileged, atol=1e-6)
     assert back.t == obs.t
     for _ in range(10):  # the same targets from the restored state: the same motion, within float32
         q = teacher.act(obs)
-        obs, *_ = env.step(q, teacher.gait_phase)
+        obs, _, _, _, info = env.step(q, teacher.gait_phase)
         back, *_ = twin.step(q, teacher.gait_phase)
+        exact_obs, _, _, _, exact_info = exact.step(q, teacher.gait_phase)
+        # restored from the observation's exact simulator state: bit for bit
+        np.testing.assert_array_equal(exact_obs.state, obs.state)
+        np.testing.assert_array_equal(exact_obs.privileged, obs.privileged)
+        np.testing.assert_array_equal(exact_obs.sim.physics, obs.sim.physics)
+        assert exact_info == info
+    assert not np.array_equal(back.state, obs.state)  # from the float32 observation alone: close only
     pos = PRIVILEGED.get(obs.privileged, "base_pos_w")
     assert np.abs(PRIVILEGED.get(back.privileged, "base_pos_w") - pos).max() < 1e-3
     assert np.abs(STATE.get(back.state, "joint_pos") - STATE.get(obs.state, "joint_pos")).max() < 1e-2
@@ -75,7 +85,15 @@ def test_the_search_crosses_cleanly_where_the_residual_alone_touches(g1_assets):
     after = run_episode(env, searching, scene, 4)
     assert before.outcome == "success" and before.contact_steps > 0
     assert after.outcome == "success" and after.contact_steps == 0
-    assert searching.search.searches >= 2 and searching.search.futures > searching.search.searches
+    # restored from the world's exact state, the clean future found is what happened: carried out to
+    # its end with no second search; searching every `replan` steps crosses cleanly too
+    s = searching.search
+    assert s.searches == 1 and s.futures > 1 and s.followed > 2 * s.cfg.replan, (s.searches, s.futures, s.followed)
+    cfg = teacher_config_of("teacher+bar_wip+search")
+    replanning = PrivilegedTeacher(dataclasses.replace(cfg, bar_search=dataclasses.replace(cfg.bar_search, follow=False)))
+    again = run_episode(env, replanning, scene, 4)
+    assert again.outcome == "success" and again.contact_steps == 0
+    assert replanning.search.searches > 2 and replanning.search.followed == 0
 
     ceil = make_scene("ceil", "seen", 0)
     steps = {}
@@ -103,7 +121,7 @@ def test_a_future_that_stops_short_of_the_bar_is_not_a_clean_crossing(g1_assets)
     search early, else a robot that stalls before the bar would count as the clean way across."""
     teacher, obs = _at_first_search(horizon=5, candidates=3)
     assert teacher.search.futures == 3  # no 5-step future crosses: every candidate was tried
-    score, clean = teacher.search._simulate(obs, teacher.controller_state(), np.zeros((5, ACTION.size)), teacher.search.bar)
+    score, clean, _ = teacher.search._simulate(obs, teacher.controller_state(), np.zeros((5, ACTION.size)), teacher.search.bar)
     assert not clean and score > -CONTACT_COST  # no contact, no fall, and not across
 
 
@@ -113,7 +131,7 @@ def test_the_search_tries_the_rest_of_its_plan_first(g1_assets, monkeypatch):
     search, tried = teacher.search, []
     simulate = search._simulate
     monkeypatch.setattr(
-        search, "_simulate", lambda o, st, noise, bar: (tried.append(noise.copy()), simulate(o, st, noise, bar))[1]
+        search, "_simulate", lambda o, st, noise, bar, beat: (tried.append(noise.copy()), simulate(o, st, noise, bar, beat))[1]
     )
     rest = np.random.default_rng(0).normal(0.0, 0.25, (search.cfg.horizon - 10, ACTION.size))  # a plan 10 steps in
     search._search(obs, teacher, search.bar, rest)
@@ -164,3 +182,21 @@ def test_search_specs():
         teacher_config_of("teacher+bar_wip+bar_wip+search")
     with pytest.raises(UsageError, match="name one"):
         TeacherConfig(bar_search=teacher_config_of("teacher+bar_wip+search").bar_search)
+
+
+def test_a_touching_future_is_cut_only_where_it_can_no_longer_win(g1_assets):
+    """Branch and bound: once a future has touched, its score can be no higher than a bound; cut
+    there when the bound is below the best so far, the search chooses what it chose before."""
+    teacher, obs = _at_first_search()
+    search, state = teacher.search, teacher.controller_state()
+    search.rng = np.random.default_rng(0)
+    for _ in range(10):  # the 4th of these futures touches the bar (and does not fall first)
+        noise = search._noise()
+        full, clean, (states, _) = search._simulate(obs, state, noise, search.bar)
+        if -FALL_COST < full < -CONTACT_COST / 2:
+            break
+    assert not clean and -FALL_COST < full < -CONTACT_COST / 2
+    same, _, (same_states, _) = search._simulate(obs, state, noise, search.bar, beat=-np.inf)
+    assert same == full and len(same_states) == len(states) and search.cut == 0
+    bound, clean, (cut_states, _) = search._simulate(obs, state, noise, search.bar, beat=np.inf)
+    assert not clean and bound >= full and len(cut_states) < len(states) and search.cut == 1

@@ -27,6 +27,8 @@ from dwmp_data.sim.scenes import SceneRecord
 from dwmp_data.spec import ACTION, CONTROL_HZ, DECIMATION, PRIVILEGED, STATE, TARGET
 
 OUTCOMES = ("success", "contact", "fall", "timeout")
+#: What :class:`SimState` keeps of MuJoCo's data: everything ``mj_step`` reads, the solver's warm start included.
+SIM_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,19 @@ class Observation:
     privileged: np.ndarray  # (PRIVILEGED.size,)
     scene: SceneRecord
     t: float
+    sim: SimState | None = None  # the world exactly, for the privileged teacher's planning; never stored
+
+
+@dataclass(frozen=True)
+class SimState:
+    """The simulated world exactly: MuJoCo's integration state and the env's own clock, targets and
+    step count. A planning copy restored from it steps bit for bit like the world it came from, where
+    one restored from the (float32) observation drifts by ~1e-3 m in 10 steps."""
+
+    physics: np.ndarray
+    gait_phase: np.ndarray
+    prev_action: np.ndarray
+    step_count: int
 
 
 @dataclass
@@ -86,6 +101,7 @@ class G1ObstacleEnv:
         self.m = build_model(scene, self.cfg.walking_policy)
         self.d = mujoco.MjData(self.m)
         self.idx = ModelIndex.of(self.m)
+        self._state_size = mujoco.mj_stateSize(self.m, SIM_STATE)
         reset_data(self.m, self.d, self.idx)
         self.camera = DepthCamera(build_world_model(scene), self.idx.camera, self.cfg.depth)
         self._target_w = np.asarray(scene.target, float)
@@ -106,10 +122,19 @@ class G1ObstacleEnv:
     def restore(self, obs: Observation) -> Observation:
         """Put the world in the state ``obs`` describes (after a ``reset`` to its scene): base pose
         and velocity, joints, the last targets as the actuators' controls, the gait clock, the step
-        count; the contact count starts again. For planning from any observation (the bar search):
-        the values are the observation's float32 ones and the solver starts cold, so the steps that
-        follow match the original world's closely, not bit for bit."""
+        count; the contact count starts again. For planning from any observation (the bar search).
+        An observation of this simulator carries its exact state (``obs.sim``): the steps that follow
+        are the original world's, bit for bit. Without it (an observation from elsewhere) the values
+        are the observation's float32 ones and the solver starts cold: close, not bit for bit."""
         assert self.scene is not None and obs.scene == self.scene, "reset to the observation's scene first"
+        self.contact_steps = 0
+        self._contacts = ContactLog(self.m, self.idx.obstacle_geoms, self.scene.obstacle_names())
+        if obs.sim is not None:
+            mujoco.mj_setState(self.m, self.d, obs.sim.physics, SIM_STATE)
+            self.gait_phase, self.prev_action = obs.sim.gait_phase.copy(), obs.sim.prev_action.copy()
+            self.step_count = obs.sim.step_count
+            self._dist = self._planar_dist()
+            return self._observe()
         d, idx = self.d, self.idx
         mujoco.mj_resetData(self.m, d)
         set_pose(d, idx, obs.state, obs.privileged)
@@ -123,8 +148,6 @@ class G1ObstacleEnv:
         clock = STATE.get(obs.state, "gait_clock")
         self.gait_phase = np.arctan2(clock[0:2], clock[2:4])
         self.step_count = int(round(obs.t * CONTROL_HZ))
-        self.contact_steps = 0
-        self._contacts = ContactLog(self.m, self.idx.obstacle_geoms, self.scene.obstacle_names())
         self._dist = self._planar_dist()
         return self._observe()
 
@@ -230,4 +253,7 @@ class G1ObstacleEnv:
         target = TARGET.pack(target_h=[c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], rel[2]])
         priv = np.concatenate([d.qpos[0:3], d.qpos[3:7], self._target_w, self._prim_table]).astype(np.float32)
         assert priv.shape == (PRIVILEGED.size,)
-        return Observation(state, target, self._depth, priv, self.scene, self.step_count / CONTROL_HZ)
+        physics = np.empty(self._state_size)
+        mujoco.mj_getState(self.m, d, physics, SIM_STATE)
+        sim = SimState(physics, self.gait_phase.copy(), self.prev_action.copy(), self.step_count)
+        return Observation(state, target, self._depth, priv, self.scene, self.step_count / CONTROL_HZ, sim)

@@ -10,6 +10,10 @@ noise of the residual's training spread, white or held for ``hold`` steps) throu
 ``tail`` metres past the residual's hand-back, and carries out the first ``replan`` steps of the
 best: the first that gets past the bar's hand-back without an obstacle contact or a fall, else the
 best scored (a fall costs most, then a contact, the less the later it comes; progress counts).
+The planning copy is restored from the simulator's exact state (``Observation.sim``), so a clean
+future is what will happen: while the world stays on it bit for bit (``follow``), it is carried out
+to its end without searching again; where the world leaves it (another policy acting, as in DAgger
+labelling, or exploration noise), the search runs every ``replan`` steps.
 Sampling-based model-predictive control over the residual's own exploration, as its training
 rollouts explored; it acts from any state (a DAgger label included).
 """
@@ -46,6 +50,9 @@ class BarSearchConfig:
         1, "control steps each noise sample is held for (1: white noise; the horizon: one offset a future).", min=1
     )
     keep: bool = setting(True, "try the rest of the plan being carried out first, then the residual's mean (MPC warm start).")
+    follow: bool = setting(
+        True, "carry a clean future out to its end while the world stays on it exactly (else search every `replan` steps)."
+    )
 
     def __post_init__(self):
         check_settings(self)
@@ -81,13 +88,15 @@ class BarSearch:
         self.model = PrivilegedTeacher(dataclasses.replace(teacher_cfg, bar_search=None))
         self.searches = 0
         self.futures = 0
+        self.followed = 0  # steps carried out past `replan` on a clean future the world stayed on
+        self.cut = 0  # futures cut short: touched, and could no longer beat the best so far
         self.plan: np.ndarray | None = None
 
     def reset(self, scene: SceneRecord, seed: int) -> None:
         self.world.reset(scene, seed)
         self.model.reset(scene, seed)
         self.rng = np.random.default_rng([seed, self.cfg.seed, 6007])
-        self.plan, self.used, self.bar = None, 0, None
+        self.plan, self.used, self.bar, self.track = None, 0, None, None
 
     def drop(self) -> None:
         """Out of every bar's zone: the next zone starts with a fresh search."""
@@ -96,16 +105,27 @@ class BarSearch:
     def offset(self, obs: Observation, teacher, bar: Component) -> np.ndarray:
         """The noise on the residual's action for this step; ``teacher`` (the one acting, its
         controller state is copied into the futures) is at ``obs``, in ``bar``'s zone."""
-        if self.plan is None or self.used >= min(self.cfg.replan, len(self.plan)) or bar is not self.bar:
+        due = self.plan is None or self.used >= min(self.cfg.replan, len(self.plan)) or bar is not self.bar
+        if due and self.plan is not None and bar is self.bar and self._on_track(obs):
+            due, self.followed = False, self.followed + 1
+        if due:
             rest = self.plan[self.used :] if self.plan is not None and bar is self.bar and self.cfg.keep else None
-            self.plan, self.used, self.bar = self._search(obs, teacher, bar, rest), 0, bar
+            (self.plan, self.track), self.used, self.bar = self._search(obs, teacher, bar, rest), 0, bar
         e = self.plan[self.used]
         self.used += 1
         return e
 
-    def _search(self, obs: Observation, teacher, bar: Component, rest: np.ndarray | None = None) -> np.ndarray:
-        """The noise of the future to carry out. ``rest``: what is left of the plan being carried
-        out, tried first (it was clean from a state close to this one), then the residual's mean."""
+    def _on_track(self, obs: Observation) -> bool:
+        """Whether the world is exactly where the clean future being carried out said it would be."""
+        k = self.used - 1  # the future's observation after the plan's last step carried out
+        if not self.cfg.follow or self.track is None or not 0 <= k < len(self.track[0]) - 1:
+            return False
+        return np.array_equal(obs.state, self.track[0][k]) and np.array_equal(obs.privileged, self.track[1][k])
+
+    def _search(self, obs: Observation, teacher, bar: Component, rest: np.ndarray | None = None):
+        """(noise, track) of the future to carry out; track: its observations' (states, privileged) if it
+        is clean, else None. ``rest``: what is left of the plan being carried out, tried first (it was
+        clean from a state close to this one), then the residual's mean."""
         c = self.cfg
         state = teacher.controller_state()
         firsts = [np.zeros((c.horizon, br.ACTION.size))]
@@ -114,33 +134,43 @@ class BarSearch:
         best = None
         for k in range(c.candidates):
             noise = firsts[k] if k < len(firsts) else self._noise()
-            score, clean = self._simulate(obs, state, noise, bar)
+            score, clean, track = self._simulate(obs, state, noise, bar, None if best is None else best[0])
             self.futures += 1
             if best is None or score > best[0]:
-                best = (score, noise)
+                best = (score, noise, track if clean else None)
             if clean:
                 break  # the first clean crossing: the least change from the plan and the residual
         self.searches += 1
-        return best[1]
+        return best[1], best[2]
 
     def _noise(self) -> np.ndarray:
         c = self.cfg
         held = self.rng.normal(0.0, c.sigma, (-(-c.horizon // c.hold), br.ACTION.size))
         return np.repeat(held, c.hold, axis=0)[: c.horizon]
 
-    def _simulate(self, obs: Observation, state: dict, noise: np.ndarray, bar: Component) -> tuple[float, bool]:
-        """(score, clean) of one future: the residual's mean plus ``noise`` while a bar is near."""
+    def _simulate(self, obs: Observation, state: dict, noise: np.ndarray, bar: Component, beat: float | None = None):
+        """(score, clean, (states, privileged) after each step) of one future: the residual's mean plus
+        ``noise`` while a bar is near. ``beat``: the best score so far; a future that has touched
+        and can no longer score above it whatever follows is cut there (its score then is a bound,
+        not lower than what it would have scored), which leaves the choice as it was."""
         w, m = self.world, self.model
         sim = w.restore(obs)
         m.load_controller_state(state)
         m.search = _Replay(noise)
         first_contact, fell, s = None, False, br.bar_frame(bar, PRIVILEGED.get(obs.privileged, "base_pos_w"))[0]
-        end, arrived = m.cfg.residual.after + self.cfg.tail, False
+        end, arrived, states, priv = m.cfg.residual.after + self.cfg.tail, False, [], []
         try:
             for k in range(len(noise)):
                 sim, _, _, _, info = w.step(m.act(sim), m.gait_phase)
+                states.append(sim.state)
+                priv.append(sim.privileged)
                 if info.contact and first_contact is None:
                     first_contact = k
+                    # at most: no fall and one step past the end, the contact's cost fixed
+                    bound = PROGRESS * (end + 0.05) - CONTACT_COST - LATE_CONTACT * (len(noise) - k)
+                    if beat is not None and bound < beat:
+                        self.cut += 1
+                        return bound, False, (states, priv)
                 if info.outcome == "fall":
                     fell = True
                     break
@@ -157,4 +187,4 @@ class BarSearch:
             score -= CONTACT_COST + LATE_CONTACT * (len(noise) - first_contact)
         # clean only once across: a future that stalls before the bar touches nothing either
         crossed = arrived or s > m.cfg.residual.after
-        return score, first_contact is None and not fell and crossed
+        return score, first_contact is None and not fell and crossed, (states, priv)
