@@ -92,6 +92,32 @@ def _sim_speed(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("bar_search_cost")
+def _bar_search_cost(r: dict, args: dict) -> list[str]:
+    rows = [
+        [
+            name,
+            f"{x['wall_s']:.1f} s",
+            f"{x['speedup_vs_replan']:.2f}×",
+            f"{x['real_time']:.1f}×",
+            f"**{x['clean_success']:.2f}**",
+            *[num(x[k]) for k in ("searches", "futures", "cut")],
+            f"{x['simulated'] / x['steps']:.1f}",
+            num(x["followed"]),
+        ]
+        for name, x in r["rows"].items()
+    ]
+    head = ["search", "wall time", "vs replan", "× real time", "clean success", "searches", "futures", "cut"]
+    n = next(iter(r["rows"].values()))["episodes"]
+    return table([*head, "simulated steps per step", "steps followed"], rows) + [
+        "",
+        f"{n} {args['split']} scenes of {args['families']} ({args['episodes']} a family, `{r['policy']}`, depth off, one "
+        "core), every scene crossed by each configuration in turn. Futures cut: touched and could no longer beat the "
+        "best so far. Steps followed: carried out past a search's `replan` steps because the world was still exactly "
+        "on the clean future.",
+    ]
+
+
 @renders("teacher_eval")
 def _teacher_eval(r: dict, args: dict) -> list[str]:
     rows, default = [], []
@@ -847,6 +873,7 @@ def _student_onnx_speed(r: dict, args: dict) -> list[str]:
 LIBS = {
     "sim_speed": ("mujoco", "onnxruntime"),
     "teacher_eval": ("mujoco", "onnxruntime"),
+    "bar_search_cost": ("mujoco", "onnxruntime"),
     "collect_speed": ("mujoco", "onnxruntime", "lerobot", "datasets"),
     "sampler_speed": ("lerobot", "datasets", "numpy"),
     "world_model_speed": ("torch", "onnxruntime"),

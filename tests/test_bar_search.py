@@ -121,7 +121,7 @@ def test_a_future_that_stops_short_of_the_bar_is_not_a_clean_crossing(g1_assets)
     search early, else a robot that stalls before the bar would count as the clean way across."""
     teacher, obs = _at_first_search(horizon=5, candidates=3)
     assert teacher.search.futures == 3  # no 5-step future crosses: every candidate was tried
-    score, clean, _ = teacher.search._simulate(obs, teacher.controller_state(), np.zeros((5, ACTION.size)), teacher.search.bar)
+    score, clean, _, _ = teacher.search._simulate(obs, teacher.controller_state(), np.zeros((5, ACTION.size)), teacher.search.bar)
     assert not clean and score > -CONTACT_COST  # no contact, no fall, and not across
 
 
@@ -184,19 +184,38 @@ def test_search_specs():
         TeacherConfig(bar_search=teacher_config_of("teacher+bar_wip+search").bar_search)
 
 
-def test_a_touching_future_is_cut_only_where_it_can_no_longer_win(g1_assets):
-    """Branch and bound: once a future has touched, its score can be no higher than a bound; cut
-    there when the bound is below the best so far, the search chooses what it chose before."""
+def test_a_touching_future_is_cut_at_its_contact_with_a_bound_on_its_score(g1_assets):
+    """Branch and bound: once a future has touched it is no clean crossing, and its score can be no
+    higher than a bound, given where it is cut; gone on with, it is the future it was."""
     teacher, obs = _at_first_search()
     search, state = teacher.search, teacher.controller_state()
     search.rng = np.random.default_rng(0)
     for _ in range(10):  # the 4th of these futures touches the bar (and does not fall first)
         noise = search._noise()
-        full, clean, (states, _) = search._simulate(obs, state, noise, search.bar)
+        full, clean, (states, _), future = search._simulate(obs, state, noise, search.bar)
         if -FALL_COST < full < -CONTACT_COST / 2:
             break
-    assert not clean and -FALL_COST < full < -CONTACT_COST / 2
-    same, _, (same_states, _) = search._simulate(obs, state, noise, search.bar, beat=-np.inf)
-    assert same == full and len(same_states) == len(states) and search.cut == 0
-    bound, clean, (cut_states, _) = search._simulate(obs, state, noise, search.bar, beat=np.inf)
-    assert not clean and bound >= full and len(cut_states) < len(states) and search.cut == 1
+    assert not clean and future is None and -FALL_COST < full < -CONTACT_COST / 2
+    cuts = search.cut
+    bound, clean, (cut_states, _), future = search._simulate(obs, state, noise, search.bar, cut=True)
+    assert future is not None and not clean and bound >= full and len(cut_states) < len(states) and search.cut == cuts + 1
+    # gone on with from where it was cut, it ends as it would have without the cut
+    assert search._finish(future, search.bar) == full
+    np.testing.assert_array_equal(np.array(future.states), np.array(states))
+
+
+@pytest.mark.parametrize("sigma,seed,clean", [(0.25, 2, True), (0.6, 3, False)])
+def test_cutting_touching_futures_leaves_the_choice_as_it_was(g1_assets, sigma, seed, clean):
+    """With or without the cut the search chooses the same future (a clean one, or with none clean
+    the best scored), the cut simulating fewer steps where a clean one came after touching ones
+    and no more where none is clean (cut ones are gone on with, not simulated again)."""
+    teacher, obs = _at_first_search()
+    search, picks = teacher.search, {}
+    for cut in (False, True):
+        search.cfg = dataclasses.replace(search.cfg, cut=cut, candidates=5, sigma=sigma)
+        search.rng, before, cuts = np.random.default_rng(seed), search.simulated, search.cut
+        noise, track = search._search(obs, teacher, search.bar)
+        picks[cut] = noise, track is not None, search.simulated - before, search.cut - cuts
+    np.testing.assert_array_equal(picks[False][0], picks[True][0])
+    assert picks[False][1] == picks[True][1] == clean
+    assert picks[True][3] >= 2 and (picks[True][2] < picks[False][2] if clean else picks[True][2] == picks[False][2]), picks

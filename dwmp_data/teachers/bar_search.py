@@ -13,7 +13,9 @@ best scored (a fall costs most, then a contact, the less the later it comes; pro
 The planning copy is restored from the simulator's exact state (``Observation.sim``), so a clean
 future is what will happen: while the world stays on it bit for bit (``follow``), it is carried out
 to its end without searching again; where the world leaves it (another policy acting, as in DAgger
-labelling, or exploration noise), the search runs every ``replan`` steps.
+labelling, or exploration noise), the search runs every ``replan`` steps. A future stops at its first
+contact (``cut``): it is no longer a clean crossing, and its score is bounded; only if no future is
+clean are the cut ones finished, best bound first, while a bound can still beat the best score.
 Sampling-based model-predictive control over the residual's own exploration, as its training
 rollouts explored; it acts from any state (a DAgger label included).
 """
@@ -53,6 +55,9 @@ class BarSearchConfig:
     follow: bool = setting(
         True, "carry a clean future out to its end while the world stays on it exactly (else search every `replan` steps)."
     )
+    cut: bool = setting(
+        True, "stop a future at its first contact; finish one only if no future is clean and its bound can win (the same choice)."
+    )
 
     def __post_init__(self):
         check_settings(self)
@@ -65,8 +70,8 @@ FALL_COST, CONTACT_COST, LATE_CONTACT, PROGRESS = 100.0, 50.0, 0.1, 2.0
 class _Replay:
     """The planning teacher's stand-in for a search: one future's noise, step by step."""
 
-    def __init__(self, noise: np.ndarray):
-        self.noise, self.k = noise, 0
+    def __init__(self, noise: np.ndarray, k: int = 0):
+        self.noise, self.k = noise, k
 
     def offset(self, obs, teacher, bar) -> np.ndarray:
         self.k += 1
@@ -74,6 +79,22 @@ class _Replay:
 
     def drop(self) -> None:
         pass  # the future ends where it ends
+
+
+@dataclass
+class _Future:
+    """One future in the planning world: its noise, and where it goes on from (the start, or where
+    it was cut: the planning world's observation, the planning teacher's controller state, steps
+    simulated and noise used so far) with what it has met."""
+
+    noise: np.ndarray
+    obs: Observation
+    controller: dict
+    k: int = 0
+    used: int = 0
+    first_contact: int | None = None
+    states: list = dataclasses.field(default_factory=list)
+    priv: list = dataclasses.field(default_factory=list)
 
 
 class BarSearch:
@@ -89,7 +110,8 @@ class BarSearch:
         self.searches = 0
         self.futures = 0
         self.followed = 0  # steps carried out past `replan` on a clean future the world stayed on
-        self.cut = 0  # futures cut short: touched, and could no longer beat the best so far
+        self.cut = 0  # futures stopped at their first contact (branch and bound)
+        self.simulated = 0  # control steps simulated in futures
         self.plan: np.ndarray | None = None
 
     def reset(self, scene: SceneRecord, seed: int) -> None:
@@ -131,46 +153,65 @@ class BarSearch:
         firsts = [np.zeros((c.horizon, br.ACTION.size))]
         if rest is not None and len(rest):
             firsts.insert(0, np.concatenate([rest, firsts[0][len(rest) :]]))
-        best = None
+        self.searches += 1
+        best, bounded = None, []  # best: (score, noise) of the futures simulated to their end
         for k in range(c.candidates):
             noise = firsts[k] if k < len(firsts) else self._noise()
-            score, clean, track = self._simulate(obs, state, noise, bar, None if best is None else best[0])
+            score, clean, track, future = self._simulate(obs, state, noise, bar, c.cut)
             self.futures += 1
-            if best is None or score > best[0]:
-                best = (score, noise, track if clean else None)
             if clean:
-                break  # the first clean crossing: the least change from the plan and the residual
-        self.searches += 1
-        return best[1], best[2]
+                return noise, track  # the first clean crossing: the least change from the plan and the residual
+            if future is not None:
+                bounded.append((score, k, future))
+            elif best is None or score > best[0]:
+                best = (score, noise)
+        # none clean: the best scored. A future cut at its first contact scores at most its bound; go on
+        # with the cut ones, best bound first, while a bound can still beat the best (branch and bound)
+        for bound, _, future in sorted(bounded, key=lambda b: (-b[0], b[1])):
+            if best is not None and bound <= best[0]:
+                break
+            score = self._finish(future, bar)
+            if best is None or score > best[0]:
+                best = (score, future.noise)
+        return best[1], None
 
     def _noise(self) -> np.ndarray:
         c = self.cfg
         held = self.rng.normal(0.0, c.sigma, (-(-c.horizon // c.hold), br.ACTION.size))
         return np.repeat(held, c.hold, axis=0)[: c.horizon]
 
-    def _simulate(self, obs: Observation, state: dict, noise: np.ndarray, bar: Component, beat: float | None = None):
-        """(score, clean, (states, privileged) after each step) of one future: the residual's mean plus
-        ``noise`` while a bar is near. ``beat``: the best score so far; a future that has touched
-        and can no longer score above it whatever follows is cut there (its score then is a bound,
-        not lower than what it would have scored), which leaves the choice as it was."""
+    def _simulate(self, obs: Observation, state: dict, noise: np.ndarray, bar: Component, cut: bool = False):
+        """(score, clean, (states, privileged) after each step, future) of one future: the residual's
+        mean plus ``noise`` while a bar is near, from ``obs`` and the acting teacher's controller
+        ``state``. ``cut``: stop at the first contact (no longer a clean crossing) and give, as its
+        score, the most it could still score; ``future`` is then where to go on from
+        (:meth:`_finish`), else None."""
+        return self._run(_Future(noise, obs, state), bar, cut)
+
+    def _finish(self, future: _Future, bar: Component) -> float:
+        """The score of a future cut at its first contact, simulated on from there to its end."""
+        return self._run(future, bar, False)[0]
+
+    def _run(self, f: _Future, bar: Component, cut: bool):
         w, m = self.world, self.model
-        sim = w.restore(obs)
-        m.load_controller_state(state)
-        m.search = _Replay(noise)
-        first_contact, fell, s = None, False, br.bar_frame(bar, PRIVILEGED.get(obs.privileged, "base_pos_w"))[0]
-        end, arrived, states, priv = m.cfg.residual.after + self.cfg.tail, False, [], []
+        sim = w.restore(f.obs)
+        m.load_controller_state(f.controller)
+        m.search = replay = _Replay(f.noise, f.used)
+        fell, s = False, br.bar_frame(bar, PRIVILEGED.get(f.obs.privileged, "base_pos_w"))[0]
+        end, arrived, n = m.cfg.residual.after + self.cfg.tail, False, len(f.noise)
         try:
-            for k in range(len(noise)):
+            for k in range(f.k, n):
                 sim, _, _, _, info = w.step(m.act(sim), m.gait_phase)
-                states.append(sim.state)
-                priv.append(sim.privileged)
-                if info.contact and first_contact is None:
-                    first_contact = k
-                    # at most: no fall and one step past the end, the contact's cost fixed
-                    bound = PROGRESS * (end + 0.05) - CONTACT_COST - LATE_CONTACT * (len(noise) - k)
-                    if beat is not None and bound < beat:
+                self.simulated += 1
+                f.states.append(sim.state)
+                f.priv.append(sim.privileged)
+                if info.contact and f.first_contact is None:
+                    f.first_contact = k
+                    if cut:  # at most: no fall and one step past the end, the contact's cost fixed
                         self.cut += 1
-                        return bound, False, (states, priv)
+                        f.obs, f.controller, f.k, f.used = sim, m.controller_state(), k + 1, replay.k
+                        bound = PROGRESS * (end + 0.05) - CONTACT_COST - LATE_CONTACT * (n - k)
+                        return bound, False, (f.states, f.priv), f
                 if info.outcome == "fall":
                     fell = True
                     break
@@ -183,8 +224,8 @@ class BarSearch:
         score = PROGRESS * s
         if fell:
             score -= FALL_COST
-        if first_contact is not None:
-            score -= CONTACT_COST + LATE_CONTACT * (len(noise) - first_contact)
+        if f.first_contact is not None:
+            score -= CONTACT_COST + LATE_CONTACT * (n - f.first_contact)
         # clean only once across: a future that stalls before the bar touches nothing either
         crossed = arrived or s > m.cfg.residual.after
-        return score, first_contact is None and not fell and crossed, (states, priv)
+        return score, f.first_contact is None and not fell and crossed, (f.states, f.priv), None
