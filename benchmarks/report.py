@@ -112,9 +112,10 @@ def _bar_search_cost(r: dict, args: dict) -> list[str]:
     return table([*head, "simulated steps per step", "steps followed"], rows) + [
         "",
         f"{n} {args['split']} scenes of {args['families']} ({args['episodes']} a family, `{r['policy']}`, depth off, one "
-        "core), every scene crossed by each configuration in turn. Futures cut: touched and could no longer beat the "
-        "best so far. Steps followed: carried out past a search's `replan` steps because the world was still exactly "
-        "on the clean future.",
+        "core), every scene crossed by each configuration in turn: the ratios hold, × real time is the machine's load "
+        "of the provenance line. Futures cut: stopped at their first contact (gone on with only where none was clean "
+        "and the bound could still win). Steps followed: carried out past a search's `replan` steps because the world "
+        "was still exactly on the clean future.",
     ]
 
 
