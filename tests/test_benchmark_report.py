@@ -398,8 +398,10 @@ def test_slit_crossing_reads_the_turn_at_the_wall_and_renders_it():
     lateral = np.full(16, 0.03)
     turned = slit.at_wall({"u": u, "heading": heading, "lateral": lateral})
     assert turned["turn_error_deg"] == pytest.approx(2.0) and turned["offset_m"] == pytest.approx(0.03)
+    assert turned["turned_m"] == pytest.approx(0.5)  # where the heading first came within 20 degrees of sideways
     facing = slit.at_wall({"u": u, "heading": np.zeros(16), "lateral": -lateral})
     assert facing["turn_error_deg"] == pytest.approx(90.0) and facing["offset_m"] == pytest.approx(0.03)
+    assert np.isnan(facing["turned_m"])
     assert slit.at_wall({"u": u - 2.0, "heading": heading, "lateral": lateral}) is None  # never reached it
 
     class R:
@@ -411,7 +413,19 @@ def test_slit_crossing_reads_the_turn_at_the_wall_and_renders_it():
     rows = {"teacher": {"seen": s, "unseen": slit.summary([None], [R(False)])}}
     res = {"rows": rows, "policies": {"teacher": "t"}, "episodes": 3, "sideways_deg": 20.0, "png": "p.png"}
     text = "\n".join(report.RENDERERS["student_slit"](res, {}))
-    assert "| teacher | **0.33** / 1.00 · 0.50 sideways · 46° · 3.0 cm | **0.00** / 1.00 · never at the wall |" in text
+    assert (
+        "| teacher | **0.33** / 1.00 · 0.50 sideways · 46° · 3.0 cm · turned 0.50 m before | **0.00** / 1.00 · never at the wall |"
+        in text
+    )
+    assert "at which the heading first came within 20° of sideways" in text
+    never = slit.summary([facing], [R(False)])
+    assert never["median_turned_m"] is None
+    rows = {"teacher": {"seen": never, "unseen": never}}
+    assert "· 90° · 3.0 cm · never turned |" in "\n".join(report.RENDERERS["student_slit"]({**res, "rows": rows}, {}))
+    # results from before the turn was measured render as they did
+    old = {k: v for k, v in s.items() if k != "median_turned_m"}
+    text = "\n".join(report.RENDERERS["student_slit"]({**res, "rows": {"teacher": {"seen": old, "unseen": old}}}, {}))
+    assert "· 3.0 cm |" in text and "first came within" not in text
 
 
 def test_ceil_clearance_is_the_distance_to_the_ceiling_and_renders(g1_assets):
