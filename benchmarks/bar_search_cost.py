@@ -9,7 +9,8 @@ other, so that the machine's load falls on all of them alike:
 - ``replan``: a search every ``replan`` steps whatever happens (the search before the exact copy).
 Depth is off (the search's cost is all simulation); the teacher acts alone, one core.
 
-    python benchmarks/bar_search_cost.py [--episodes 4] [--split seen] [--families bar,mbar,mceilbar]
+    python benchmarks/bar_search_cost.py [--episodes 4] [--split seen] [--families bar,mbar,mceilbar] \
+        [--set horizon=450] [--configs "follow + cut"]
 """
 
 from __future__ import annotations
@@ -40,6 +41,10 @@ def main() -> None:
     ap.add_argument("--split", default="seen")
     ap.add_argument("--families", default="bar,mbar,mceilbar")
     ap.add_argument("--policy", default="teacher+bar_wip+search", help="a searching teacher spec")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="NAME=VALUE", help="a BarSearchConfig setting for every configuration"
+    )
+    ap.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated, of: {', '.join(CONFIGS)}")
     _record.add_results_arg(ap, "bar_search_cost")
     args = ap.parse_args()
     clock = _record.start()
@@ -47,12 +52,17 @@ def main() -> None:
     base = teacher_config_of(args.policy)
     if base.bar_search is None:
         ap.error(f"--policy {args.policy!r} does not search (end it with +search)")
+    base = dataclasses.replace(base, bar_search=dataclasses.replace(base.bar_search, **settings(ap, args.set)))
+    names = [c.strip() for c in args.configs.split(",") if c.strip()]
+    if not names or any(name not in CONFIGS for name in names):
+        ap.error(f"--configs {args.configs!r}: choose from {', '.join(CONFIGS)}")
+    configs = {name: CONFIGS[name] for name in names}
     env = G1ObstacleEnv(EnvConfig(render_depth=False))
-    rows = {name: {"wall_s": 0.0, "steps": 0, "episodes": 0, "clean": 0, **dict.fromkeys(COUNTERS, 0)} for name in CONFIGS}
+    rows = {name: {"wall_s": 0.0, "steps": 0, "episodes": 0, "clean": 0, **dict.fromkeys(COUNTERS, 0)} for name in configs}
     for fam in parse_families(args.families):
         for s in episode_seeds(args.seed, args.episodes):
             scene = make_scene(fam, args.split, s)
-            for name, over in CONFIGS.items():
+            for name, over in configs.items():
                 teacher = PrivilegedTeacher(dataclasses.replace(base, bar_search=dataclasses.replace(base.bar_search, **over)))
                 t0 = time.perf_counter()
                 res = run_episode(env, teacher, scene, s)
@@ -63,14 +73,32 @@ def main() -> None:
                 r["clean"] += int(res.clean_success)
                 for k in COUNTERS:
                     r[k] += getattr(teacher.search, k)
-            print(f"{fam} {s}: " + ", ".join(f"{n} {rows[n]['wall_s']:.1f} s" for n in CONFIGS), flush=True)
-    ref = rows["replan"]["wall_s"]
+            print(f"{fam} {s}: " + ", ".join(f"{n} {rows[n]['wall_s']:.1f} s" for n in configs), flush=True)
+    ref = rows["replan"]["wall_s"] if "replan" in rows else None
     for name, r in rows.items():
         r["clean_success"] = r["clean"] / r["episodes"]
-        r["speedup_vs_replan"] = ref / r["wall_s"]
+        r["speedup_vs_replan"] = ref / r["wall_s"] if ref else None
         r["real_time"] = r["steps"] / CONTROL_HZ / r["wall_s"]
-        print(f"{name:14s} {r['wall_s']:7.1f} s  x{r['speedup_vs_replan']:.2f}  clean {r['clean_success']:.2f}  " + str(r))
-    _record.write(args.results, "bar_search_cost", args, {"rows": rows, "policy": args.policy}, clock)
+        print(f"{name:14s} {r['wall_s']:7.1f} s  clean {r['clean_success']:.2f}  " + str(r))
+    search = dataclasses.asdict(base.bar_search)
+    _record.write(args.results, "bar_search_cost", args, {"rows": rows, "policy": args.policy, "search": search}, clock)
+
+
+def settings(ap, pairs: list[str]) -> dict:
+    """--set NAME=VALUE pairs as BarSearchConfig overrides, each VALUE read as its field's type."""
+    from dwmp_data.teachers.bar_search import BarSearchConfig
+
+    types = {f.name: type(getattr(BarSearchConfig(), f.name)) for f in dataclasses.fields(BarSearchConfig)}
+    out = {}
+    for pair in pairs:
+        name, _, value = pair.partition("=")
+        if name not in types or not value:
+            ap.error(f"--set {pair!r}: NAME=VALUE with NAME one of {', '.join(types)}")
+        try:
+            out[name] = value.lower() in ("1", "true", "yes") if types[name] is bool else types[name](value)
+        except ValueError:
+            ap.error(f"--set {pair!r}: {name} takes a {types[name].__name__}")
+    return out
 
 
 if __name__ == "__main__":

@@ -98,7 +98,7 @@ def _bar_search_cost(r: dict, args: dict) -> list[str]:
         [
             name,
             f"{x['wall_s']:.1f} s",
-            f"{x['speedup_vs_replan']:.2f}×",
+            f"{x['speedup_vs_replan']:.2f}×" if x["speedup_vs_replan"] else "—",
             f"{x['real_time']:.1f}×",
             f"**{x['clean_success']:.2f}**",
             *[num(x[k]) for k in ("searches", "futures", "cut")],
@@ -109,9 +109,11 @@ def _bar_search_cost(r: dict, args: dict) -> list[str]:
     ]
     head = ["search", "wall time", "vs replan", "× real time", "clean success", "searches", "futures", "cut"]
     n = next(iter(r["rows"].values()))["episodes"]
+    changed = ", ".join(args.get("set") or []) or "default settings"
     return table([*head, "simulated steps per step", "steps followed"], rows) + [
         "",
-        f"{n} {args['split']} scenes of {args['families']} ({args['episodes']} a family, `{r['policy']}`, depth off, one "
+        f"{n} {args['split']} scenes of {args['families']} ({args['episodes']} a family, `{r['policy']}` at {changed}, "
+        "depth off, one "
         "core), every scene crossed by each configuration in turn: the ratios hold, × real time is the machine's load "
         "of the provenance line. Futures cut: stopped at their first contact (gone on with only where none was clean "
         "and the bound could still win). Steps followed: carried out past a search's `replan` steps because the world "
