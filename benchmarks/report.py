@@ -81,12 +81,23 @@ def _sim_speed(r: dict, args: dict) -> list[str]:
         [
             ["physics only (`mj_step` replaying the same targets)", f"{r['physics_rt']:.1f}×", num(r["physics_us_per_step"])],
             ["sim + teacher + depth", f"{r['full_rt']:.1f}×", num(r["full_us_per_step"])],
-        ],
+        ]
+        + (
+            [[f"sim + `{r['baseline_id']}` + depth (the baseline)", f"{r['baseline_rt']:.1f}×", num(r["baseline_us_per_step"])]]
+            if "baseline_rt" in r
+            else []
+        ),
+    )
+    versus = (
+        f"; the teacher's loop takes {r['full_us_per_step'] / r['baseline_us_per_step']:.2f}× the baseline's time a step "
+        "(each scene run by both in turn)"
+        if "baseline_rt" in r
+        else ""
     )
     return out + [
         "",
         f"{r['scenes']} scenes ({args['episodes_per_family']} per family), {num(r['control_steps'])} control steps "
-        f"({num(r['simulated_s'])} s simulated); time ratio full / physics {r['ratio_full_physics']:.2f}.",
+        f"({num(r['simulated_s'])} s simulated); time ratio full / physics {r['ratio_full_physics']:.2f}{versus}.",
         f"Target ≥ {r['target_full_rt']:g}× real time on one core: "
         f"**{verdict(r['full_rt'], r['target_full_rt'])} ({r['full_rt']:.1f}×)**.",
     ]

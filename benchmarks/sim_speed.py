@@ -4,7 +4,10 @@ The teacher crosses a fixed set of scenes with depth at 10 Hz; the joint targets
 are then replayed through ``mj_step`` alone on the same scenes (same states, same contacts), so
 the ratio isolates what the teacher, the observation and the depth camera add to the physics.
 
-    python benchmarks/sim_speed.py [--episodes-per-family 2] [--policy teacher+none]
+    python benchmarks/sim_speed.py [--episodes-per-family 2] [--policy teacher+none] [--baseline teacher+bar_wip]
+
+``--baseline``: another teacher's full loop on the same scenes, each scene run by both in turn (the
+machine's load falls on both alike), so the two can be compared as a ratio.
 """
 
 from __future__ import annotations
@@ -30,29 +33,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes-per-family", type=int, default=2)
     ap.add_argument("--policy", default="teacher", help="teacher spec (teacher+none: without the bar residual)")
+    ap.add_argument("--baseline", help="a teacher spec whose full loop runs beside, scene by scene")
     _record.add_results_arg(ap, "sim_speed")
     args = ap.parse_args()
     clock = _record.start()
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     scenes = [make_scene(f, "seen", s) for f in FAMILIES for s in range(args.episodes_per_family)]
     teacher = make_policy(args.policy)
+    baseline = make_policy(args.baseline) if args.baseline else None
     env = G1ObstacleEnv(EnvConfig())  # default: depth 64x64 at 10 Hz with noise
 
-    full_s, steps, logs = 0.0, 0, []
+    full_s, steps, logs, base_s, base_steps = 0.0, 0, [], 0.0, 0
     for i, sc in enumerate(scenes):
-        obs = env.reset(sc, seed=i)
-        teacher.reset(sc, i)
-        actions = []
-        t0 = time.perf_counter()
-        while True:
-            a = teacher.act(obs)
-            obs, _, term, trunc, _ = env.step(a, teacher.gait_phase)
-            actions.append(a)
-            if term or trunc:
-                break
-        full_s += time.perf_counter() - t0
+        actions, dt = full_loop(env, teacher, sc, i)
+        full_s += dt
         steps += len(actions)
         logs.append(np.asarray(actions))
+        if baseline is not None:
+            actions, dt = full_loop(env, baseline, sc, i)
+            base_s, base_steps = base_s + dt, base_steps + len(actions)
 
     phys_s = 0.0
     for sc, actions in zip(scenes, logs):
@@ -69,6 +68,16 @@ def main() -> None:
     print(f"physics only          : {sim_s / phys_s:6.1f}x real time ({phys_s / steps * 1e6:.0f} us/step)")
     print(f"sim + teacher + depth : {sim_s / full_s:6.1f}x real time ({full_s / steps * 1e6:.0f} us/step)")
     print(f"ratio full / physics  : {phys_s / full_s:.2f}")
+    extra = {}
+    if baseline is not None:
+        base_rt = base_steps / CONTROL_HZ / base_s
+        print(f"baseline {args.baseline}: {base_rt:6.1f}x real time ({base_s / base_steps * 1e6:.0f} us/step)")
+        extra = {
+            "baseline_id": baseline.policy_id,
+            "baseline_rt": base_rt,
+            "baseline_us_per_step": base_s / base_steps * 1e6,
+            "baseline_control_steps": base_steps,
+        }
     _record.write(
         args.results,
         "sim_speed",
@@ -86,9 +95,24 @@ def main() -> None:
             "ratio_full_physics": phys_s / full_s,
             "target_full_rt": TARGET_RT,
             "policy_id": teacher.policy_id,
+            **extra,
         },
         clock,
     )
+
+
+def full_loop(env: G1ObstacleEnv, teacher, scene, seed: int) -> tuple[list[np.ndarray], float]:
+    """(joint targets, seconds) of the teacher crossing ``scene`` with depth, observation and all."""
+    obs = env.reset(scene, seed=seed)
+    teacher.reset(scene, seed)
+    actions = []
+    t0 = time.perf_counter()
+    while True:
+        a = teacher.act(obs)
+        obs, _, term, trunc, _ = env.step(a, teacher.gait_phase)
+        actions.append(a)
+        if term or trunc:
+            return actions, time.perf_counter() - t0
 
 
 if __name__ == "__main__":
