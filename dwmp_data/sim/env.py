@@ -130,6 +130,7 @@ class G1ObstacleEnv:
         self.contact_steps = 0
         self._contacts = ContactLog(self.m, self.idx.obstacle_geoms, self.scene.obstacle_names())
         if obs.sim is not None:
+            assert obs.sim.physics.shape == (self._state_size,), "the observation's simulator state is another model's"
             mujoco.mj_setState(self.m, self.d, obs.sim.physics, SIM_STATE)
             self.gait_phase, self.prev_action = obs.sim.gait_phase.copy(), obs.sim.prev_action.copy()
             self.step_count = obs.sim.step_count
