@@ -29,7 +29,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from student_eval import add_scene_args
-from student_lateral import draw, family_crossings, finish
+from student_lateral import draw, family_crossings, finish, lead_teachers
 
 from dwmp_data.collect import item_scene
 from dwmp_data.episodes import EpisodeData
@@ -38,8 +38,6 @@ from dwmp_data.sim.depth import DepthCamera, DepthConfig
 from dwmp_data.sim.robot import OBSTACLE_PREFIX, ModelIndex, build_model, build_world_model, set_pose
 from dwmp_data.sim.scenes import SPLITS, SceneRecord
 from dwmp_data.spec import PRIVILEGED
-from dwmp_data.teachers.planner import PlannerConfig
-from dwmp_data.teachers.teacher import TeacherConfig
 
 #: Distances beyond this are not resolved (m): a clearance this large is "far".
 FAR = 0.5
@@ -111,14 +109,6 @@ def summary(curves: list[dict], results: list[EpisodeResult]) -> dict:
     return out
 
 
-def teachers(leads: list[float]) -> dict[str, TeacherConfig]:
-    """The default teacher, and one per extra crouch lead."""
-    out = {"teacher": TeacherConfig()}
-    for lead in leads:
-        out[f"teacher@lead{lead:g}"] = TeacherConfig(planner=PlannerConfig(crouch_lead=lead))
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scene_args(ap, 10, "Ceil scenes per split", pooled=True)
@@ -136,7 +126,9 @@ def main() -> None:
     clock = _record.start()
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
-    for k, (name, desc, eps, curves, items) in enumerate(family_crossings(args, "ceil", "ceil", teachers(args.crouch_lead))):
+    for k, (name, desc, eps, curves, items) in enumerate(
+        family_crossings(args, "ceil", "ceil", lead_teachers("crouch_lead", args.crouch_lead, "lead"))
+    ):
         results = [EpisodeResult.of(e.meta) for e in eps]
         for cv, ep, it in zip(curves, eps, items):
             scene = item_scene(it)

@@ -34,6 +34,7 @@ from dwmp_data.episodes import EpisodeData
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import SPLITS, SceneRecord
 from dwmp_data.spec import CONTROL_HZ, PRIVILEGED
+from dwmp_data.teachers.planner import PlannerConfig
 from dwmp_data.teachers.teacher import PrivilegedTeacher, TeacherConfig
 from dwmp_data.vec_rollout import TeacherBatchPolicy, run_episodes
 from dwmp_models.student import StudentBatchPolicy, load_student, torch_threads
@@ -76,6 +77,15 @@ def family_crossings(args, family: str, kind: str, teachers: dict[str, TeacherCo
                 eps += run_episodes(policy, items, env_cfg, args.envs, 2)
         run_items = items * len(batch_policies)
         yield name, desc, eps, [crossing(e, item_scene(it), kind) for e, it in zip(eps, run_items)], run_items
+
+
+def lead_teachers(field: str, leads: list[float], tag: str) -> dict[str, TeacherConfig]:
+    """The default teacher, and one per extra value of a PlannerConfig lead (``field``), named
+    ``teacher@<tag><value>``: the teachers a crossing benchmark compares its students with."""
+    out = {"teacher": TeacherConfig()}
+    for lead in leads:
+        out[f"teacher@{tag}{lead:g}"] = TeacherConfig(planner=PlannerConfig(**{field: lead}))
+    return out
 
 
 def policies(args, teachers: dict[str, TeacherConfig] | None = None) -> dict:

@@ -29,12 +29,10 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from student_eval import add_scene_args
-from student_lateral import draw, family_crossings, finish
+from student_lateral import draw, family_crossings, finish, lead_teachers
 
 from dwmp_data.rollout import EpisodeResult
 from dwmp_data.sim.scenes import SPLITS
-from dwmp_data.teachers.planner import PlannerConfig
-from dwmp_data.teachers.teacher import TeacherConfig
 
 #: A crossing counts as sideways within this many degrees of the teacher's 90-degree turn.
 SIDEWAYS_DEG = 20.0
@@ -93,9 +91,8 @@ def main() -> None:
     fig, ax = plt.subplots(2, 1, figsize=(9, 8), sharex=True)
     rows, meta = {}, {}
     lo, hi = -1.5, 1.0
-    leads = {f"teacher@side{x:g}": TeacherConfig(planner=PlannerConfig(sideways_lead=x)) for x in args.sideways_lead}
     for k, (name, desc, eps, curves, _) in enumerate(
-        family_crossings(args, "narrow", "narrow", {"teacher": TeacherConfig(), **leads})
+        family_crossings(args, "narrow", "narrow", lead_teachers("sideways_lead", args.sideways_lead, "side"))
     ):
         results = [EpisodeResult.of(e.meta) for e in eps]
         walls = [at_wall(c) for c in curves]
