@@ -6,7 +6,8 @@ other, so that the machine's load falls on all of them alike:
   is carried out to its end while the world stays on it, and a future that touched is cut once it
   can no longer beat the best so far;
 - ``follow``: the same without the cut (the same choices, only slower: the cut's saving);
-- ``replan``: a search every ``replan`` steps whatever happens (the search before the exact copy).
+- ``replan``: a search every ``replan`` steps whatever happens (the search as it was before follow
+  and cut, now from the exact copy).
 Depth is off (the search's cost is all simulation); the teacher acts alone, one core.
 
     python benchmarks/bar_search_cost.py [--episodes 4] [--split seen] [--families bar,mbar,mceilbar] \
