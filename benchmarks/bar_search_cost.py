@@ -11,7 +11,7 @@ other, so that the machine's load falls on all of them alike:
 Depth is off (the search's cost is all simulation); the teacher acts alone, one core.
 
     python benchmarks/bar_search_cost.py [--episodes 4] [--split seen] [--families bar,mbar,mceilbar] \
-        [--set horizon=450] [--configs "follow + cut"]
+        [--set horizon=450] [--set residual.after=0.4] [--configs "follow + cut"]
 """
 
 from __future__ import annotations
@@ -24,7 +24,9 @@ import time
 import _record
 
 from cli.policies import teacher_config_of
+from dwmp_data.errors import DwmpError
 from dwmp_data.rollout import episode_seeds, run_episode
+from dwmp_data.settings import with_overrides
 from dwmp_data.sim.env import EnvConfig, G1ObstacleEnv
 from dwmp_data.sim.scenes import make_scene, parse_families
 from dwmp_data.spec import CONTROL_HZ
@@ -43,7 +45,12 @@ def main() -> None:
     ap.add_argument("--families", default="bar,mbar,mceilbar")
     ap.add_argument("--policy", default="teacher+bar_wip+search", help="a searching teacher spec")
     ap.add_argument(
-        "--set", action="append", default=[], metavar="NAME=VALUE", help="a BarSearchConfig setting for every configuration"
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="a teacher setting for every configuration: a BarSearchConfig name (horizon=450) or a dotted TeacherConfig "
+        "path (residual.after=0.4, planner.crouch_lead=0.8)",
     )
     ap.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated, of: {', '.join(CONFIGS)}")
     _record.add_results_arg(ap, "bar_search_cost")
@@ -53,13 +60,21 @@ def main() -> None:
     base = teacher_config_of(args.policy)
     if base.bar_search is None:
         ap.error(f"--policy {args.policy!r} does not search (end it with +search)")
-    base = dataclasses.replace(base, bar_search=dataclasses.replace(base.bar_search, **settings(ap, args.set)))
+    search_names = {f.name for f in dataclasses.fields(base.bar_search)}
+    paths = [f"bar_search.{p}" if p.partition("=")[0] in search_names else p for p in args.set]
+    try:
+        base = with_overrides(base, paths)
+    except DwmpError as e:
+        ap.error(str(e))
     names = [c.strip() for c in args.configs.split(",") if c.strip()]
     if not names or any(name not in CONFIGS for name in names):
         ap.error(f"--configs {args.configs!r}: choose from {', '.join(CONFIGS)}")
     configs = {name: CONFIGS[name] for name in names}
     env = G1ObstacleEnv(EnvConfig(render_depth=False))
-    rows = {name: {"wall_s": 0.0, "steps": 0, "episodes": 0, "clean": 0, **dict.fromkeys(COUNTERS, 0)} for name in configs}
+    rows = {
+        name: {"wall_s": 0.0, "steps": 0, "episodes": 0, "clean": 0, "clean_by_family": {}, **dict.fromkeys(COUNTERS, 0)}
+        for name in configs
+    }
     for fam in parse_families(args.families):
         for s in episode_seeds(args.seed, args.episodes):
             scene = make_scene(fam, args.split, s)
@@ -72,6 +87,7 @@ def main() -> None:
                 r["steps"] += res.steps
                 r["episodes"] += 1
                 r["clean"] += int(res.clean_success)
+                r["clean_by_family"][fam] = r["clean_by_family"].get(fam, 0) + int(res.clean_success)
                 for k in COUNTERS:
                     r[k] += getattr(teacher.search, k)
             print(f"{fam} {s}: " + ", ".join(f"{n} {rows[n]['wall_s']:.1f} s" for n in configs), flush=True)
@@ -83,23 +99,6 @@ def main() -> None:
         print(f"{name:14s} {r['wall_s']:7.1f} s  clean {r['clean_success']:.2f}  " + str(r))
     search = dataclasses.asdict(base.bar_search)
     _record.write(args.results, "bar_search_cost", args, {"rows": rows, "policy": args.policy, "search": search}, clock)
-
-
-def settings(ap, pairs: list[str]) -> dict:
-    """--set NAME=VALUE pairs as BarSearchConfig overrides, each VALUE read as its field's type."""
-    from dwmp_data.teachers.bar_search import BarSearchConfig
-
-    types = {f.name: type(getattr(BarSearchConfig(), f.name)) for f in dataclasses.fields(BarSearchConfig)}
-    out = {}
-    for pair in pairs:
-        name, _, value = pair.partition("=")
-        if name not in types or not value:
-            ap.error(f"--set {pair!r}: NAME=VALUE with NAME one of {', '.join(types)}")
-        try:
-            out[name] = value.lower() in ("1", "true", "yes") if types[name] is bool else types[name](value)
-        except ValueError:
-            ap.error(f"--set {pair!r}: {name} takes a {types[name].__name__}")
-    return out
 
 
 if __name__ == "__main__":

@@ -121,6 +121,11 @@ def _bar_search_cost(r: dict, args: dict) -> list[str]:
     head = ["search", "wall time", "vs replan", "× real time", "clean success", "searches", "futures", "cut"]
     n = next(iter(r["rows"].values()))["episodes"]
     changed = ", ".join(args.get("set") or []) or "default settings"
+    fams = [
+        f"{name}: " + ", ".join(f"{f} {c}/{args['episodes']}" for f, c in x["clean_by_family"].items())
+        for name, x in r["rows"].items()
+        if "clean_by_family" in x  # absent in runs before it was recorded
+    ]
     return table([*head, "simulated steps per step", "steps followed"], rows) + [
         "",
         f"{n} {args['split']} scenes of {args['families']} ({args['episodes']} a family, `{r['policy']}` at {changed}, "
@@ -129,6 +134,7 @@ def _bar_search_cost(r: dict, args: dict) -> list[str]:
         "of the provenance line. Futures cut: stopped at their first contact (gone on with only where none was clean "
         "and the bound could still win). Steps followed: carried out past a search's `replan` steps because the world "
         "was still exactly on the clean future.",
+        *([""] + [f"Clean crossings per family, {f}." for f in fams] if fams else []),
     ]
 
 
@@ -158,7 +164,8 @@ def _teacher_eval(r: dict, args: dict) -> list[str]:
     out = table([*head, "who touched what (episodes)"], rows)
     low = min(x["clean_success"] for x in default)
     lowest = ", ".join(f"{x['family']} {x['split']}" for x in default if x["clean_success"] == low)
-    who = [f"Teacher: `{r['policy_id']}`."] if r.get("policy_id") else []
+    changed = f" with {', '.join(f'`{x}`' for x in args['set'])}" if args.get("set") else ""
+    who = [f"Teacher: `{r['policy_id']}`{changed}."] if r.get("policy_id") else []
     return out + [
         "",
         *who,

@@ -7,6 +7,7 @@ which obstacles. Contact does not end an episode here, so one run gives both rat
 
     python benchmarks/teacher_eval.py [--episodes 20] [--hard-episodes 10] [--policy teacher+none]
         [--families bar,mbar,mceilbar]   # a subset: the same scenes per family as in the full run
+        [--set residual.after=0.4]       # one TeacherConfig setting changed (repeatable)
 """
 
 from __future__ import annotations
@@ -15,10 +16,13 @@ import argparse
 
 import _record
 
-from cli.policies import make_policy
+from cli.policies import teacher_config_of
+from dwmp_data.errors import DwmpError
 from dwmp_data.rollout import contact_summary, evaluate, summarise
+from dwmp_data.settings import with_overrides
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import FAMILIES, parse_families
+from dwmp_data.teachers.teacher import PrivilegedTeacher
 
 #: Beyond the default: (family, difficulty, what it is).
 HARD = [
@@ -39,10 +43,22 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", default="teacher", help="teacher spec (teacher+none: no bar residual)")
     ap.add_argument("--families", default=",".join(FAMILIES), help="comma-separated families (and their harder cells)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="a TeacherConfig setting, dotted into its parts (planner.crouch_lead=0.8, residual.after=0.4, "
+        "bar_search.horizon=450); repeatable",
+    )
     _record.add_results_arg(ap, "teacher_eval")
     args = ap.parse_args()
     clock = _record.start()
-    teacher, cfg = make_policy(args.policy), EnvConfig()
+    try:
+        teacher = PrivilegedTeacher(with_overrides(teacher_config_of(args.policy), args.set))
+    except DwmpError as e:
+        ap.error(str(e))
+    cfg = EnvConfig()
     families = parse_families(args.families)
     rows = []
     for split in ("seen", "unseen"):

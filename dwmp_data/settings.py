@@ -6,7 +6,7 @@ for library callers. Here (not in ``dwmp_models``) so that data-side configs use
 
 from __future__ import annotations
 
-from dataclasses import field, fields
+from dataclasses import field, fields, is_dataclass, replace
 from typing import Any
 
 from dwmp_data.errors import UsageError
@@ -29,3 +29,42 @@ def check_settings(cfg) -> None:
 def check_choice(value: str, choices: tuple[str, ...], what: str) -> None:
     if value not in choices:
         raise UsageError(f"unknown {what} {value!r}; choose one of {', '.join(choices)}")
+
+
+def with_overrides(cfg, pairs: list[str]):
+    """``cfg`` (a frozen dataclass) with ``PATH=VALUE`` overrides, PATH a field or a dotted path
+    into nested configs (``planner.crouch_lead=0.8``); each VALUE is read as its field's current
+    type, so a benchmark can vary one setting of a config it does not otherwise expose."""
+    for pair in pairs:
+        path, eq, value = pair.partition("=")
+        if not eq or not path or not value:
+            raise UsageError(f"{pair!r}: expected PATH=VALUE (e.g. planner.crouch_lead=0.8)")
+        cfg = _override(cfg, path.split("."), value, pair)
+    return cfg
+
+
+def _override(cfg, names: list[str], value: str, pair: str):
+    head, rest = names[0], names[1:]
+    known = {f.name for f in fields(cfg)}
+    if head not in known:
+        raise UsageError(f"{pair!r}: {type(cfg).__name__} has no setting {head!r}; it has {', '.join(sorted(known))}")
+    cur = getattr(cfg, head)
+    if rest:
+        if cur is None or not is_dataclass(cur):
+            raise UsageError(f"{pair!r}: {head} is {cur!r}, not a config with settings of its own")
+        return replace(cfg, **{head: _override(cur, rest, value, pair)})
+    if is_dataclass(cur):
+        raise UsageError(f"{pair!r}: {head} is a config; name one of its settings ({head}.NAME=VALUE)")
+    kind = type(cur)
+    try:
+        if kind is bool:
+            if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                raise ValueError(value)
+            new = value.lower() in ("1", "true", "yes")
+        elif kind in (int, float, str):
+            new = kind(value)
+        else:
+            raise UsageError(f"{pair!r}: {head} holds a {kind.__name__}, which cannot be set from text")
+    except ValueError:
+        raise UsageError(f"{pair!r}: {head} takes a {kind.__name__}, got {value!r}") from None
+    return replace(cfg, **{head: new})

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import types
 import typing
 
@@ -230,3 +231,44 @@ def test_library_callers_get_the_same_ranges():
         EvalConfig(part="test")
     with pytest.raises(UsageError, match="unknown split"):
         RolloutOptions(split="train")
+
+
+def test_with_overrides_sets_nested_teacher_settings_by_their_types():
+    from dwmp_data.settings import with_overrides
+    from dwmp_data.teachers.bar_search import BarSearchConfig
+    from dwmp_data.teachers.teacher import TeacherConfig
+
+    base = TeacherConfig(bar_residual="bar_wip", bar_search=BarSearchConfig())
+    cfg = with_overrides(base, ["planner.crouch_lead=0.8", "residual.after=0.4", "bar_search.horizon=450", "bar_search.cut=no"])
+    assert (cfg.planner.crouch_lead, cfg.residual.after, cfg.bar_search.horizon, cfg.bar_search.cut) == (0.8, 0.4, 450, False)
+    assert isinstance(cfg.bar_search.horizon, int)
+    assert base.residual.after == 0.6 and base.bar_search.horizon == 300  # a copy: the original is untouched
+    assert with_overrides(base, []) is base
+
+
+@pytest.mark.parametrize(
+    "pair, says",
+    [
+        ("planner.nope=1", "PlannerConfig has no setting 'nope'"),
+        ("planner=1", "planner is a config"),
+        ("planner.lead=abc", "lead takes a float"),
+        ("bar_search.cut=maybe", "cut takes a bool"),
+        ("bar_search.horizon=0", "horizon must be >= 1"),  # the config's own range check
+        ("residual.after", "expected PATH=VALUE"),
+    ],
+)
+def test_with_overrides_refuses_what_it_cannot_set_by_name(pair, says):
+    from dwmp_data.settings import with_overrides
+    from dwmp_data.teachers.bar_search import BarSearchConfig
+    from dwmp_data.teachers.teacher import TeacherConfig
+
+    with pytest.raises(UsageError, match=re.escape(says)):
+        with_overrides(TeacherConfig(bar_residual="bar_wip", bar_search=BarSearchConfig()), [pair])
+
+
+def test_a_search_setting_needs_a_searching_teacher():
+    from dwmp_data.settings import with_overrides
+    from dwmp_data.teachers.teacher import TeacherConfig
+
+    with pytest.raises(UsageError, match="bar_search is None"):
+        with_overrides(TeacherConfig(), ["bar_search.horizon=450"])
