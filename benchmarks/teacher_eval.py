@@ -39,7 +39,7 @@ TARGET_SUCCESS = 0.9
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--hard-episodes", type=int, default=10)
+    ap.add_argument("--hard-episodes", type=int, default=10, help="episodes per harder cell (0: none)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", default="teacher", help="teacher spec (teacher+none: no bar residual)")
     ap.add_argument("--families", default=",".join(FAMILIES), help="comma-separated families (and their harder cells)")
@@ -66,7 +66,7 @@ def main() -> None:
         touched = contact_summary(res)
         for fam, s in summarise(res).items():
             rows.append({"family": fam, "split": split, "difficulty": 0.0, "what": "default", **s, "contacts": touched[fam]})
-    for fam, diff, what in (h for h in HARD if h[0] in families):
+    for fam, diff, what in (h for h in HARD if h[0] in families and args.hard_episodes > 0):
         res = evaluate(teacher, [fam], "seen", args.hard_episodes, args.seed, diff, cfg)
         s = summarise(res)[fam]
         rows.append(
