@@ -41,6 +41,12 @@ class PlannerConfig:
     tuck_slit: float = 1.0  # slits narrower than this are crossed with arms tucked
     deep_crouch_below: float = 1.1  # ceilings lower than this need the deep crouch
     wait_centring: float = 0.1  # m off a slit's gate line beyond which waiting for a posture still centres
+    #: Inside ``centre_before`` m of a slit's face, a robot more than ``centre_tolerance`` m off its gate
+    #: line stops advancing and slides onto it: the field's saturated steer (``max_lateral``) leaves a
+    #: robot that drifted ~1 m sideways under a ceiling (bar_wip's hand-back) at the wall, not the slit.
+    #: 0: off (being measured, issue 12).
+    centre_before: float = 0.0
+    centre_tolerance: float = 0.1
 
     def lead_for(self, mode: str) -> float:
         """How far before its near face an obstacle crossed in ``mode`` starts that mode (m)."""

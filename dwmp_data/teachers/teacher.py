@@ -74,6 +74,12 @@ class TeacherConfig:
             raise UsageError("the bar search perturbs a bar residual's actions: name one (e.g. teacher+bar_wip+search)")
 
 
+def _across(vx: float, vy: float, normal: tuple[float, float]) -> tuple[float, float]:
+    """The velocity less its component along ``normal``: sliding along a wall's face, not towards it."""
+    along = vx * normal[0] + vy * normal[1]
+    return vx - along * normal[0], vy - along * normal[1]
+
+
 class PrivilegedTeacher:
     def __init__(self, cfg: TeacherConfig = TeacherConfig(), exploration_levels: tuple[int, ...] = (0,)):
         self.cfg = cfg
@@ -140,15 +146,18 @@ class PrivilegedTeacher:
         self.mode = g.mode
         c, s = math.cos(yaw), math.sin(yaw)
         vwx, vwy = float(g.velocity_w[0]), float(g.velocity_w[1])
+        p = self.cfg.planner
+        before_slit = g.next_mode in SLIT_MODES and g.dist_to_face > 0
         if want is not UPRIGHT and g.dist_to_face < 0.45 and not self.walker.posture_settled:
             # wait for the posture ramp just before the obstacle; before a slit, still centring on
             # its gate line if well off it: a robot drifted sideways (under a ceiling) would wait
             # beside a wall
-            if g.next_mode in SLIT_MODES and abs(g.lateral) > self.cfg.planner.wait_centring:
-                along = vwx * g.normal_w[0] + vwy * g.normal_w[1]
-                vwx, vwy = vwx - along * g.normal_w[0], vwy - along * g.normal_w[1]
+            if before_slit and abs(g.lateral) > p.wait_centring:
+                vwx, vwy = _across(vwx, vwy, g.normal_w)
             else:
                 vwx = vwy = 0.0
+        elif before_slit and g.dist_to_face < p.centre_before and abs(g.lateral) > p.centre_tolerance:
+            vwx, vwy = _across(vwx, vwy, g.normal_w)  # far off the line just before the wall: slide onto it first
         vx, vy = c * vwx + s * vwy, -s * vwx + c * vwy
         heading_err = 0.0 if math.isnan(g.heading) else _wrap(g.heading - yaw)
         wz = min(max(self.cfg.yaw_gain * heading_err, -self.cfg.max_yaw_rate), self.cfg.max_yaw_rate)
