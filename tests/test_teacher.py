@@ -75,6 +75,16 @@ def test_summary_rates(teacher):
     assert s["episodes"] == 2 and s["success"] == 0.5 and s["fall"] == 0.5 and s["contact"] == 0.5
 
 
+def _world_command(teacher, obs, pos) -> np.ndarray:
+    """The teacher's planar velocity command at ``pos`` (world frame, m/s)."""
+    priv = obs.privileged.copy()
+    priv[PRIVILEGED.slices["base_pos_w"]][:2] = pos
+    cmd = teacher.command(dataclasses.replace(obs, privileged=priv))
+    yaw = yaw_of(PRIVILEGED.get(priv, "base_quat_w").astype(float))
+    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    return rot @ (cmd[:2] * [TRACK_VX, TRACK_VY])
+
+
 @pytest.mark.parametrize("family, lateral, centres", [("narrow", 0.25, True), ("narrow", 0.05, False), ("ceil", 0.25, False)])
 def test_waiting_for_its_posture_the_teacher_centres_on_a_slit_only(g1_assets, family, lateral, centres):
     """Just before an obstacle whose posture has not ramped in, the teacher holds its ground; well
@@ -88,17 +98,36 @@ def test_waiting_for_its_posture_the_teacher_centres_on_a_slit_only(g1_assets, f
     teacher = PrivilegedTeacher()
     teacher.reset(scene, 0)
     pos = np.asarray(c.gate[:2]) - (c.half_depth + 0.3) * c.normal + lateral * c.tangent
-    priv = obs.privileged.copy()
-    priv[PRIVILEGED.slices["base_pos_w"]][:2] = pos
-    cmd = teacher.command(dataclasses.replace(obs, privileged=priv))
+    v_w = _world_command(teacher, obs, pos)
     assert 0 < teacher.field(pos).dist_to_face < 0.45 and not teacher.walker.posture_settled
-    yaw = yaw_of(PRIVILEGED.get(priv, "base_quat_w").astype(float))
-    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-    v_w = rot @ (cmd[:2] * [TRACK_VX, TRACK_VY])
     if centres:
         assert abs(v_w @ c.normal) < 1e-9 and v_w @ c.tangent < -0.01  # sideways, back to the line
     else:
-        np.testing.assert_array_equal(cmd[:2], 0.0)
+        np.testing.assert_array_equal(v_w, 0.0)
+
+
+@pytest.mark.parametrize(
+    "centre_before, lateral, slides", [(1.0, 0.3, True), (1.0, 0.05, False), (0.5, 0.3, False), (0.0, 0.3, False)]
+)
+def test_far_off_a_slits_line_before_its_wall_the_teacher_slides_onto_it(g1_assets, centre_before, lateral, slides):
+    """Inside ``centre_before`` of a slit's face (beyond the posture wait), a robot more than
+    ``centre_tolerance`` off the gate line stops advancing and slides onto it; near the line, or with
+    the rule off, it walks on."""
+    cfg = planner.PlannerConfig(centre_before=centre_before)
+    scene = make_scene("mbar", "seen", 0)  # bar, then the 0.9 m slit (tucked arms)
+    c = scene.components[1]
+    assert c.kind == "narrow" and planner.crossing_mode(c, cfg) in planner.SLIT_MODES
+    obs = G1ObstacleEnv(FAST).reset(scene, 0)
+    teacher = PrivilegedTeacher(TeacherConfig(planner=cfg))
+    teacher.reset(scene, 0)
+    pos = np.asarray(c.gate[:2]) - (c.half_depth + 0.6) * c.normal + lateral * c.tangent
+    g = teacher.field(pos)
+    assert g.gate == 1 and abs(g.dist_to_face - 0.6) < 1e-9  # beyond the posture wait (0.45 m)
+    v_w = _world_command(teacher, obs, pos)
+    if slides:
+        assert abs(v_w @ c.normal) < 1e-9 and v_w @ c.tangent < -0.01  # along the wall, back to the line
+    else:
+        assert v_w @ c.normal > 0.1  # on towards the slit
 
 
 def _starts_before_the_lead(scene, cfg) -> bool:
