@@ -147,16 +147,16 @@ class PrivilegedTeacher:
         c, s = math.cos(yaw), math.sin(yaw)
         vwx, vwy = float(g.velocity_w[0]), float(g.velocity_w[1])
         p = self.cfg.planner
-        before_slit = g.next_mode in SLIT_MODES and g.dist_to_face > 0
+        slit = g.next_mode in SLIT_MODES
         if want is not UPRIGHT and g.dist_to_face < 0.45 and not self.walker.posture_settled:
             # wait for the posture ramp just before the obstacle; before a slit, still centring on
             # its gate line if well off it: a robot drifted sideways (under a ceiling) would wait
             # beside a wall
-            if before_slit and abs(g.lateral) > p.wait_centring:
+            if slit and abs(g.lateral) > p.wait_centring:
                 vwx, vwy = _across(vwx, vwy, g.normal_w)
             else:
                 vwx = vwy = 0.0
-        elif before_slit and g.dist_to_face < p.centre_before and abs(g.lateral) > p.centre_tolerance:
+        elif slit and 0 < g.dist_to_face < p.centre_before and abs(g.lateral) > p.centre_tolerance:
             vwx, vwy = _across(vwx, vwy, g.normal_w)  # far off the line just before the wall: slide onto it first
         vx, vy = c * vwx + s * vwy, -s * vwx + c * vwy
         heading_err = 0.0 if math.isnan(g.heading) else _wrap(g.heading - yaw)
