@@ -145,12 +145,12 @@ def test_held_noise_is_one_offset_per_block():
 
     search = BarSearch.__new__(BarSearch)  # only the noise: no planning world needed
     for hold, blocks in ((1, 300), (20, 15), (300, 1), (7, 43)):
-        search.cfg, search.rng = BarSearchConfig(hold=hold), np.random.default_rng(0)
+        search.cfg, search.rng = BarSearchConfig(hold=hold, horizon=300), np.random.default_rng(0)
         noise = search._noise()
         assert noise.shape == (300, ACTION.size)
         assert len(np.unique(noise[:, 0])) == blocks and (noise[:hold] == noise[0]).all()
     search.cfg, search.rng = BarSearchConfig(), np.random.default_rng(0)  # white: the draw it always was
-    np.testing.assert_array_equal(search._noise(), np.random.default_rng(0).normal(0.0, 0.25, (300, ACTION.size)))
+    np.testing.assert_array_equal(search._noise(), np.random.default_rng(0).normal(0.0, 0.25, (search.cfg.horizon, ACTION.size)))
 
 
 def test_the_searching_teacher_labels_a_students_states(g1_assets):
@@ -209,10 +209,11 @@ def test_cutting_touching_futures_leaves_the_choice_as_it_was(g1_assets, sigma, 
     """With or without the cut the search chooses the same future (a clean one, or with none clean
     the best scored), the cut simulating fewer steps where a clean one came after touching ones
     and no more where none is clean (cut ones are gone on with, not simulated again)."""
-    teacher, obs = _at_first_search()
+    teacher, obs = _at_first_search(horizon=300)
     search, picks = teacher.search, {}
     for cut in (False, True):
-        search.cfg = dataclasses.replace(search.cfg, cut=cut, candidates=5, sigma=sigma)
+        # horizon 300: the seeds were chosen for its draws (one clean future after touching ones / none clean)
+        search.cfg = dataclasses.replace(search.cfg, cut=cut, candidates=5, sigma=sigma, horizon=300)
         search.rng, before, cuts = np.random.default_rng(seed), search.simulated, search.cut
         noise, track = search._search(obs, teacher, search.bar)
         picks[cut] = noise, track is not None, search.simulated - before, search.cut - cuts

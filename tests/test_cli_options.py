@@ -242,7 +242,7 @@ def test_with_overrides_sets_nested_teacher_settings_by_their_types():
     cfg = with_overrides(base, ["planner.crouch_lead=0.8", "residual.after=0.4", "bar_search.horizon=450", "bar_search.cut=no"])
     assert (cfg.planner.crouch_lead, cfg.residual.after, cfg.bar_search.horizon, cfg.bar_search.cut) == (0.8, 0.4, 450, False)
     assert isinstance(cfg.bar_search.horizon, int)
-    assert base.residual.after == 0.6 and base.bar_search.horizon == 300  # a copy: the original is untouched
+    assert base.residual.after == 0.6 and base.bar_search.horizon == BarSearchConfig().horizon  # the original is untouched
     assert with_overrides(base, []) is base
 
 

@@ -41,7 +41,10 @@ class BarSearchConfig:
         "futures simulated per search at most (the first: the rest of the plan being carried out, or the residual's mean).",
         min=1,
     )
-    horizon: int = setting(300, "control steps a future is simulated for at most.", min=1)
+    #: 450 (was 300): a future then reaches the slit after mceilbar's ceiling, which is where the
+    #: searching teacher failed (40 scenes a split, with the planner's slit centring: clean 0.95 / 0.95
+    #: against 0.88 / 0.95 at 300, for ~1.4x the time; benchmarks/RESULTS.md).
+    horizon: int = setting(450, "control steps a future is simulated for at most.", min=1)
     replan: int = setting(20, "control steps of the chosen future carried out before the next search.", min=1)
     sigma: float = setting(0.25, "std of the noise on the residual's action in the other futures (its training noise).", min=0)
     tail: float = setting(
