@@ -9,6 +9,7 @@ unchanged), and, for runs averaged as seeds of one name, the same teacher data a
 with distinct seeds. Nothing is re-run.
 
     python benchmarks/student_table.py [--eval benchmarks/results/student_eval.json ...]
+    python benchmarks/student_table.py --eval benchmarks/results/table3_*.json --results benchmarks/results/table3.json
 """
 
 from __future__ import annotations
@@ -113,9 +114,10 @@ def main() -> None:
     ap.add_argument(
         "--eval",
         type=Path,
-        action="append",
+        nargs="+",
+        action="extend",
         default=None,
-        help="a student_eval.py results file (repeatable; default: every benchmarks/results/student_eval*.json)",
+        help="student_eval.py results files (one or more, repeatable; default: every benchmarks/results/student_eval*.json)",
     )
     _record.add_results_arg(ap, "student_table")
     args = ap.parse_args()
