@@ -44,11 +44,12 @@ class PlannerConfig:
     #: Inside ``centre_before`` m of a slit's face, a robot more than ``centre_tolerance`` m off its gate
     #: line stops advancing and slides onto it: the field's saturated steer (``max_lateral``) leaves a
     #: robot that drifted ~1 m sideways under a ceiling (bar_wip's hand-back) at the wall, not the slit.
-    #: With the searching teacher, 40 mceilbar scenes a split: clean 0.95 / 0.95 against 0.88 / 0.98
-    #: without (horizon 450; benchmarks/RESULTS.md). It also fires on 12 of 40 seen narrow approaches
-    #: (up to 0.7 s slower) and costs one of them its clean crossing. 0: off.
+    #: With the searching teacher, 40 mceilbar scenes a split: clean 0.93 / 0.98 against 0.88 / 0.98
+    #: without (horizon 450; benchmarks/RESULTS.md). At a 0.1 m tolerance it did as well on mceilbar
+    #: (0.95 / 0.95) but fired on 12 of 40 seen plain-narrow approaches and cost one of them its clean
+    #: crossing; at 0.25 m narrow is as without it (38 / 40 of 40). 0: off.
     centre_before: float = 1.0
-    centre_tolerance: float = 0.1
+    centre_tolerance: float = 0.25
 
     def lead_for(self, mode: str) -> float:
         """How far before its near face an obstacle crossed in ``mode`` starts that mode (m)."""
