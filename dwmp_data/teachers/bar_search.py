@@ -42,8 +42,8 @@ class BarSearchConfig:
         min=1,
     )
     #: 450 (was 300): a future then reaches the slit after mceilbar's ceiling, which is where the
-    #: searching teacher failed (40 scenes a split, with the planner's slit centring: clean 0.95 / 0.95
-    #: against 0.88 / 0.95 at 300, for ~1.4x the time; benchmarks/RESULTS.md).
+    #: searching teacher failed (40 scenes a split, with the planner's slit centring at 0.1 m: clean
+    #: 0.95 / 0.95 against 0.88 / 0.95 at 300, for ~1.4x the time; benchmarks/RESULTS.md).
     horizon: int = setting(450, "control steps a future is simulated for at most.", min=1)
     replan: int = setting(20, "control steps of the chosen future carried out before the next search.", min=1)
     sigma: float = setting(0.25, "std of the noise on the residual's action in the other futures (its training noise).", min=0)
