@@ -121,6 +121,8 @@ def _bar_search_cost(r: dict, args: dict) -> list[str]:
     head = ["search", "wall time", "vs replan", "× real time", "clean success", "searches", "futures", "cut"]
     n = next(iter(r["rows"].values()))["episodes"]
     changed = ", ".join(args.get("set") or []) or "default settings"
+    # the default horizon changed (300 before c8de97d); runs that did not record their settings ran at 300
+    changed += f" (futures of up to {r.get('search', {}).get('horizon', 300)} steps)"
     fams = [
         f"{name}: " + ", ".join(f"{f} {c}/{args['episodes']}" for f, c in x["clean_by_family"].items())
         for name, x in r["rows"].items()
