@@ -10,6 +10,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from cli.common import console, friendly
 from cli.options import COLLECT_ROLLOUT, RolloutOptions, with_configs
+from cli.policies import labeler_factory
 from dwmp_data.collect import CollectPlan, collect_to_dataset, parse_shard, shard_range
 from dwmp_data.lerobot_io import dataset_dir
 from dwmp_data.rollout import is_clean_success
@@ -30,6 +31,14 @@ def collect_command(
         help="K/N: collect only the K-th (0..N-1) contiguous share of the --episodes plan items, a complete "
         "dataset of its own, e.g. one per SLURM array task; join them with `dwmp dataset merge`.",
     ),
+    label: str = typer.Option(
+        None,
+        help="Teacher spec (e.g. 'teacher'): also store, for every frame, that teacher's exploration-free action for "
+        "the state (action.teacher, a DAgger label shadowing what was executed). A student cloning an exploring "
+        "teacher's dataset then imitates the expert's answer in its off-expert states, not the noise executed there; "
+        "`dwmp finetune-student` clones the labels when a D_teacher has them (--clone). Works for a student --policy too. "
+        "A dataset is labelled throughout or not at all: --resume needs the same choice.",
+    ),
 ) -> None:
     """Collect episodes in simulation and write them as a LeRobot v3 dataset.
 
@@ -43,6 +52,7 @@ def collect_command(
     plan = CollectPlan(rollout.families, rollout.split, rollout.seed, rollout.difficulty)
     share = parse_shard(shard)
     factory, env_cfg = rollout.policy_factory(), rollout.env_config()
+    labels = labeler_factory(label) if label is not None else None
     path = dataset_dir(root, repo_id)
     columns = (
         TextColumn("[bold]{task.description}"),
@@ -84,6 +94,7 @@ def collect_command(
             log=console.print,
             on_start=started,
             shard=share,
+            labeler_factory=labels,
         )
     if res.interrupted:
         console.print(f"[yellow]interrupted[/]: {res.total} episodes are in {path}; continue with the same command plus --resume")

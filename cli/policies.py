@@ -88,5 +88,11 @@ def policy_factory(spec: str, exploration: str = "0") -> Callable[[], Policy]:
     return functools.partial(PrivilegedTeacher, teacher_config_of(spec), parse_levels(exploration))
 
 
+def labeler_factory(spec: str) -> Callable[[], PrivilegedTeacher]:
+    """A picklable factory of the exploration-free teacher of ``spec`` (a teacher spec only): the
+    labeller of ``dwmp collect --label``."""
+    return functools.partial(PrivilegedTeacher, teacher_config_of(spec))
+
+
 def make_policy(spec: str, exploration: str = "0") -> Policy:
     return policy_factory(spec, exploration)()

@@ -14,6 +14,11 @@ episode. Measured with one worker: 0.84-0.87x the sim-only loop with files, 0.80
 
 Episodes end at the first obstacle contact by default (:data:`CONTACT_TERMINATES`), as the paper's
 Phase 1 does; every episode records whether they did, and ``--resume`` refuses to mix the two.
+
+With a ``labeler`` (``dwmp collect --label``), every frame also stores the exploration-free
+privileged teacher's action for that state (``action.teacher``, shadowing the executed history as
+DAgger's labels do): an exploring teacher's data keep their off-expert states, and a student
+cloning them can imitate the expert's answer there rather than the noise that was executed.
 """
 
 from __future__ import annotations
@@ -148,11 +153,16 @@ def episode_meta(
     )
 
 
-def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> EpisodeData:
-    """One plan item -> one recorded episode."""
+def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str, labeler=None) -> EpisodeData:
+    """One plan item -> one recorded episode; with a ``labeler`` (a :class:`PrivilegedTeacher` of
+    its own), each frame also carries its label of that frame's observation."""
     scene = item_scene(item)
-    rec = EpisodeRecorder()
-    res = run_episode(env, policy, scene, item.seed, on_step=rec)
+    rec = EpisodeRecorder(labelled=labeler is not None)
+    on_step = rec
+    if labeler is not None:
+        labeler.reset(scene, item.seed)
+        on_step = lambda obs, action, reward, info: rec(obs, action, reward, info, labeler.label(obs))
+    res = run_episode(env, policy, scene, item.seed, on_step=on_step)
     return rec.finish(episode_meta(item, scene, res, policy, phase, env.cfg))
 
 
@@ -160,15 +170,18 @@ def simulate(item: PlanItem, env: G1ObstacleEnv, policy: Policy, phase: str) -> 
 _WORKER: dict = {}
 
 
-def _worker_init(policy_factory: Callable[[], Policy], env_cfg: EnvConfig, phase: str, handoff: str) -> None:
+def _worker_init(
+    policy_factory: Callable[[], Policy], env_cfg: EnvConfig, phase: str, handoff: str, labeler_factory: Callable | None
+) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
-    _WORKER.update(env=G1ObstacleEnv(env_cfg), policy=policy_factory(), phase=phase, handoff=handoff)
+    labeler = labeler_factory() if labeler_factory is not None else None
+    _WORKER.update(env=G1ObstacleEnv(env_cfg), policy=policy_factory(), phase=phase, handoff=handoff, labeler=labeler)
 
 
 def _worker_run(item: PlanItem) -> str:
-    ep = simulate(item, _WORKER["env"], _WORKER["policy"], _WORKER["phase"])
+    ep = simulate(item, _WORKER["env"], _WORKER["policy"], _WORKER["phase"], _WORKER["labeler"])
     path = os.path.join(_WORKER["handoff"], f"{item.index}.pkl")
     with open(path + ".tmp", "wb") as f:
         pickle.dump(ep, f, protocol=pickle.HIGHEST_PROTOCOL)
@@ -213,8 +226,10 @@ def run_plan(
     workers: int,
     phase: str = "teacher",
     handoff: Path | str | None = None,
+    labeler_factory: Callable | None = None,
 ) -> Iterator[EpisodeData]:
-    """Recorded episodes in plan order. ``workers=0`` simulates inline (no processes).
+    """Recorded episodes in plan order (labelled by a teacher of ``labeler_factory`` when given).
+    ``workers=0`` simulates inline (no processes).
 
     The workers start at once, not at the first ``next()``: they simulate while the caller opens
     its dataset (importing lerobot alone takes ~3 s). At most ``workers + AHEAD`` episodes are in
@@ -227,7 +242,8 @@ def run_plan(
         raise UsageError(f"workers must be >= 0, got {workers}")
     if workers == 0:
         env, policy = G1ObstacleEnv(env_cfg), policy_factory()
-        return (simulate(item, env, policy, phase) for item in items)
+        labeler = labeler_factory() if labeler_factory is not None else None
+        return (simulate(item, env, policy, phase, labeler) for item in items)
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked ONNX / torch thread state
     if handoff is None:
         handoff = tempfile.mkdtemp(prefix="dwmp-collect-")
@@ -235,7 +251,7 @@ def run_plan(
         shutil.rmtree(handoff, ignore_errors=True)  # a killed run's leftovers (its lock is gone)
         Path(handoff).mkdir(parents=True)
     handoff = str(handoff)
-    pool = _start_pool(ctx, workers, (policy_factory, env_cfg, phase, handoff))
+    pool = _start_pool(ctx, workers, (policy_factory, env_cfg, phase, handoff, labeler_factory))
     todo = iter(items)
 
     def drain() -> Iterator[EpisodeData]:
@@ -352,9 +368,12 @@ def collect_to_dataset(
     on_start=None,
     log=print,
     shard: tuple[int, int] | None = None,
+    labeler_factory: Callable | None = None,
 ) -> CollectResult:
     """Collect ``episodes`` plan items into the LeRobot dataset at ``path`` (with ``shard`` (K, N):
     only the K-th contiguous share of them, a complete dataset of its own; see ``dwmp dataset merge``).
+    ``labeler_factory``: every frame also stores that teacher's label (``action.teacher``); a dataset
+    is labelled throughout or not at all (``--resume`` refuses to mix).
 
     Ctrl-C or SIGTERM stop cleanly: every finished episode is finalized and ``--resume`` continues.
     """
@@ -370,7 +389,10 @@ def collect_to_dataset(
     probe = policy_factory() if resume else None
     probe_id = probe.policy_id if resume else None
     # Checks and crash recovery first; lerobot is opened once the workers are simulating.
-    writer = EpisodeWriter(path, repo_id, "resume" if resume else "create", checkpoint_s, log=log, lazy=True)
+    labelled = labeler_factory is not None
+    writer = EpisodeWriter(
+        path, repo_id, "resume" if resume else "create", checkpoint_s, log=log, lazy=True, teacher_action=labelled
+    )
     existing = episode_table(path) if resume else []
     settings = data_settings(env_cfg, probe) if resume else None
     share = shard_range(episodes, shard)
@@ -385,7 +407,7 @@ def collect_to_dataset(
     # killed run's episodes in flight are removed by the next run, never leaked.
     handoff = path.with_name(f".{path.name}.handoff")
     shutil.rmtree(handoff, ignore_errors=True)
-    simulated = run_plan(items, policy_factory, env_cfg, workers, phase, handoff=handoff)
+    simulated = run_plan(items, policy_factory, env_cfg, workers, phase, handoff=handoff, labeler_factory=labeler_factory)
     with StopRequest(on_request=lambda: log("stopping after the episode being simulated; it will be kept")) as stop:
         try:
             writer.open()

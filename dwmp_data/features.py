@@ -88,11 +88,13 @@ FEATURES: tuple[Feature, ...] = (
 )
 
 TEACHER_ACTION_KEY = ACTION_KEY + ".teacher"
-#: Student datasets only: the privileged teacher's label for each executed step (DAgger), beside
-#: ``action``, the joint targets the student executed. Written after ``action``.
+#: The privileged teacher's label for each executed step (DAgger), beside ``action``, the joint
+#: targets executed: in student datasets, and in teacher datasets collected with ``--label`` (the
+#: exploration-free expert's action where an exploring teacher executed a perturbed one).
+#: Written after ``action``.
 TEACHER_ACTION = Feature(TEACHER_ACTION_KEY, "teacher_action", "float32", ACTION)
-#: Columns a dataset may or may not have; which ones it has is its schema (a student dataset
-#: resumes as a student dataset).
+#: Columns a dataset may or may not have; which ones it has is its schema (a labelled dataset
+#: resumes as a labelled one).
 OPTIONAL_FEATURES: tuple[Feature, ...] = (TEACHER_ACTION,)
 FEATURE: dict[str, Feature] = {f.key: f for f in FEATURES + OPTIONAL_FEATURES}
 
@@ -131,7 +133,7 @@ LATER_META_COLUMNS: tuple[str, ...] = ("episode.contact_terminates", "episode.co
 
 def dataset_columns(teacher_action: bool = False) -> tuple[Feature, ...]:
     """The per-frame columns of a dataset, in order: :data:`FEATURES`, with ``action.teacher`` after
-    ``action`` in a student dataset that stores the teacher's labels."""
+    ``action`` in a dataset that stores the teacher's labels."""
     if not teacher_action:
         return FEATURES
     at = [f.key for f in FEATURES].index(ACTION_KEY) + 1

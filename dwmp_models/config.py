@@ -230,6 +230,8 @@ REPRESENTATIONS = ("dwmp", "dwmp-nokoopman", "dreamer", "dreamer-prop", "vae", "
 ENGINES = ("onnx", "torch")
 #: What beta-NLL's std weight is taken over (Student.step_nll): each joint's own, or a step's mean.
 NLL_BETA_PER = ("joint", "step")
+#: What the student clones on a D_teacher that stores the teacher's labels (``dwmp collect --label``).
+CLONE = ("label", "executed")
 #: The world-model kind each representation reads its features from (raw: none, trained end to end).
 REPRESENTATION_MODEL = {
     "dwmp": "dwmp",
@@ -315,6 +317,12 @@ class FinetuneConfig:
     teacher_share: float = setting(
         0.5, "Share of each policy batch drawn from D_teacher (the rest: relabelled D_student).", min=0.0, max=1.0
     )
+    clone: str = setting(
+        "label",
+        "What the BC term imitates on a D_teacher collected with `dwmp collect --label`: label (the exploration-free "
+        "teacher's action at each state) | executed (the action taken there, exploration noise and all). A D_teacher "
+        "without labels is cloned on its executed actions either way.",
+    )
     lambda_bc: float = setting(
         1.0, "lambda_bc: weight of the teacher-action negative log-likelihood (Eq. student_loss).", min=0.0
     )
@@ -373,6 +381,7 @@ class FinetuneConfig:
         check_settings(self)
         check_choice(self.engine, ENGINES, "engine")
         check_choice(self.nll_beta_per, NLL_BETA_PER, "nll_beta_per")
+        check_choice(self.clone, CLONE, "clone")
         check_choice(self.device, DEVICES, "device")
         if self.lambda_rl > 0 and self.explore_std == 0:
             raise UsageError("--lambda-rl weighs executed actions against the policy's mean: give the rollouts --explore-std > 0")

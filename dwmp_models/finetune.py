@@ -28,8 +28,9 @@ pretrained (the paper's Fig. 1). ``warmup=False`` starts the world model from ra
 every iteration (``val_depth_mse``) to draw Fig. 4.
 
 Line 6, Eq. (student_loss): lambda_bc x the Gaussian negative log-likelihood of the teacher's
-actions, on D_teacher windows (the teacher acted) and on relabelled D_student windows (the label of
-the student's own states), plus the reward term ``lambda_rl`` x advantage-weighted regression
+actions, on D_teacher windows (what the teacher executed, or its exploration-free labels where the
+dataset stores them: ``dwmp collect --label``, ``--clone``) and on relabelled D_student windows (the
+label of the student's own states), plus the reward term ``lambda_rl`` x advantage-weighted regression
 (AWR) on D_student: the executed actions' log-likelihood weighted by exp(advantage), advantages from
 a critic fitted to the env's discounted return. Rollouts with the policy's mean execute nothing
 but the mean, so the term needs ``explore_std`` > 0 (noise on the mean in training rollouts; the
@@ -245,14 +246,30 @@ def student_loss(student: Student, parts: list[Part], cfg: FinetuneConfig, criti
     return total, critic_loss, terms
 
 
+def teacher_keys(store: FrameStore, cfg: FinetuneConfig, log=print) -> tuple[str, ...]:
+    """What D_teacher's windows hold: the model's inputs, and the teacher's labels when the dataset
+    stores them (``dwmp collect --label``) and ``cfg.clone`` is ``label``."""
+    if TEACHER_ACTION_KEY not in store.arrays:
+        return MODEL_KEYS
+    if cfg.clone == "executed":
+        log(f"D_teacher stores teacher labels ({TEACHER_ACTION_KEY}); cloning the executed actions (--clone executed)")
+        return MODEL_KEYS
+    log(f"D_teacher stores teacher labels ({TEACHER_ACTION_KEY}): cloning them, not the executed actions (--clone label)")
+    return (*MODEL_KEYS, TEACHER_ACTION_KEY)
+
+
 def draw(teacher: WindowSampler, buffer: ReplayBuffer, norm: Normalizer, n: int, cfg: FinetuneConfig, device) -> list:
     """``n`` windows, ``teacher_share`` of them from D_teacher (all while D_student is empty), as
-    (name, Batch, normalised teacher actions, share, returns or None) per dataset."""
+    (name, Batch, normalised teacher actions, share, returns or None) per dataset. D_teacher's
+    teacher actions are its labels where its windows hold them (:func:`teacher_keys`), else the
+    executed ones."""
     n_teacher = n if not len(buffer) else round(n * cfg.teacher_share)
     out = []
     if n_teacher:
-        tb = Batch.from_windows(teacher.sample(n_teacher), norm, device)
-        out.append(("bc_teacher", tb, tb.action, cfg.teacher_share if len(buffer) else 1.0, None))
+        w = teacher.sample(n_teacher)
+        tb = Batch.from_windows(w, norm, device)
+        labels = torch.from_numpy(norm.action(w[TEACHER_ACTION_KEY])).to(device) if TEACHER_ACTION_KEY in w else tb.action
+        out.append(("bc_teacher", tb, labels, cfg.teacher_share if len(buffer) else 1.0, None))
     if n - n_teacher > 0:
         w = buffer.sample(n - n_teacher)
         labels = torch.from_numpy(norm.action(w[TEACHER_ACTION_KEY])).to(device)
@@ -420,7 +437,12 @@ def finetune_student(
         raise MissingError(f"--teacher-dataset {teacher_dataset} does not exist (collect one with `dwmp collect`)")
     tstore = FrameStore.open(teacher_dataset, log=log)
     teacher = WindowSampler(
-        tstore, seq_len=cfg.seq_len, keys=MODEL_KEYS, part="train", val_fraction=cfg.val_fraction, seed=cfg.seed
+        tstore,
+        seq_len=cfg.seq_len,
+        keys=teacher_keys(tstore, cfg, log),
+        part="train",
+        val_fraction=cfg.val_fraction,
+        seed=cfg.seed,
     )
     val_windows = _val_windows(tstore, cfg)
     model, norm, wm_cfg = init_world_model(world_model, scfg, cfg.warmup, tstore, teacher.episodes, cfg.seed)

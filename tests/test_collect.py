@@ -211,6 +211,7 @@ def test_other_schema_is_refused(tmp_path, g1_assets):
         (("--repo-id", "local/a*?;b"), "not one the Hugging Face Hub accepts"),
         (("--repo-id", "local/new\nline"), "not one the Hugging Face Hub accepts"),
         (("--exploration", "5"), "exploration levels"),
+        (("--label", "student:runs/x"), "expected a teacher spec"),
     ],
 )
 def test_bad_arguments_fail_before_anything_is_written(extra, message, tmp_path):

@@ -68,7 +68,7 @@ def check_schema(
     """Raise DatasetError listing the differences if ``path`` is not a dwmp dataset of this schema.
 
     ``teacher_action``: whether the dataset must store the teacher's labels (``action.teacher``), or
-    None for its own choice (a teacher dataset is checked as one, a student dataset as one).
+    None for its own choice (a dataset is checked as labelled or not by what its features hold).
     ``appending``: episodes are to be added, so the dataset must hold every column this dwmp writes;
     to be read it may lack the :data:`~dwmp_data.features.LATER_META_COLUMNS`.
     Returns whether it stores them."""
@@ -78,7 +78,7 @@ def check_schema(
         raise DatasetError(f"{path} is recorded at {info.get('fps')} fps, dwmp writes {CONTROL_HZ}")
     own = has_teacher_action(feats)
     if teacher_action is not None and teacher_action != own:
-        kind = "a student dataset with teacher labels" if own else "a dataset without teacher labels"
+        kind = "a dataset with teacher labels" if own else "a dataset without teacher labels"
         raise DatasetError(
             f"{path} is {kind} ({TEACHER_ACTION_KEY} {'present' if own else 'absent'}); "
             f"episodes {'with' if teacher_action else 'without'} labels cannot be appended to it. "

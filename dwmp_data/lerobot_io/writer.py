@@ -56,8 +56,9 @@ class EpisodeWriter:
 
     ``mode``: ``"create"`` (the directory must not exist), ``"resume"`` (it must exist with the
     same schema; a killed run is first rolled back to its last checkpoint).
-    ``teacher_action``: the dataset stores the teacher's label of every step (``action.teacher``, a
-    student dataset) and every episode written must carry them; None on resume takes the dataset's
+    ``teacher_action``: the dataset stores the teacher's label of every step (``action.teacher``: a
+    student dataset, or an exploring teacher's with ``dwmp collect --label``) and every episode
+    written must carry them; None on resume takes the dataset's
     own choice, on create means False.
     """
 
@@ -137,7 +138,7 @@ class EpisodeWriter:
             raise DatasetError(
                 f"{self.path} {'stores' if self.teacher_action else 'has no'} teacher labels ({TEACHER_ACTION_KEY}), "
                 f"but episode {m.plan_index} ({m.policy_id}, phase {m.phase}) is {'un' if ep.teacher_action is None else ''}labelled; "
-                "write labelled student episodes and unlabelled ones to separate datasets"
+                "write labelled episodes and unlabelled ones to separate datasets"
             )
         meta_values = {}
         for name, (dtype, field) in META_COLUMNS.items():
