@@ -3,7 +3,8 @@ measured, so that ``benchmarks/report.py`` renders RESULTS.md's tables from the 
 table can never disagree with the run it claims to show.
 
 Each script calls :func:`add_results_arg` on its parser, :func:`start` before measuring and
-:func:`write` at the end. Nothing here imports the project or a heavy library.
+:func:`write` at the end. Nothing here imports a heavy library (of the project, only
+:mod:`dwmp_data.provenance`, the standard library's git call that run dirs record too).
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import math
 import os
 import platform
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -67,16 +67,10 @@ def _memory_gb() -> float | None:
 
 
 def _git() -> dict:
-    def run(*cmd):
-        return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, timeout=30, check=False).stdout.strip()
+    from dwmp_data.provenance import code_identity  # stdlib only: no heavy import
 
-    try:
-        commit = run("rev-parse", "HEAD")
-        # Uncommitted edits to tracked files mean the commit alone does not identify the code.
-        dirty = bool(run("status", "--porcelain", "--untracked-files=no"))
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": commit or None, "dirty": dirty if commit else None}
+    code = code_identity()
+    return {"commit": code["commit"], "dirty": code["dirty"]}
 
 
 def _load() -> list[float]:

@@ -61,6 +61,7 @@ from dwmp_data.episodes import EpisodeData
 from dwmp_data.errors import DatasetError, ExistsError, MissingError, UsageError
 from dwmp_data.features import DEPTH_KEY, MODEL_KEYS, TEACHER_ACTION_KEY
 from dwmp_data.lerobot_io import EpisodeWriter, episode_table
+from dwmp_data.provenance import code_starts
 from dwmp_data.rollout import EpisodeResult, is_clean_success, summarise
 from dwmp_data.sampler import FrameStore, WindowSampler, read_dataset_episodes
 from dwmp_data.signals import StopRequest
@@ -475,7 +476,7 @@ def finetune_student(
         "world_model": _resolved(world_model),
     }
 
-    start, history, best = 0, [], None
+    start, history, best, code = 0, [], None, []
     if resume:
         ck = _load_resume(ck_path, settings, identity)
         student.load_state_dict(ck["student"])
@@ -487,6 +488,7 @@ def finetune_student(
             opt_critic.load_state_dict(ck["optim_critic"])
         norm = Normalizer.from_dict(ck["normalizer"])
         start, history, best = int(ck["iteration"]), ck["history"], ck["best"]
+        code = ck.get("code", [])  # runs before 2026-12-24 did not record it
     val = Batch.from_windows(val_windows, norm, device) if val_windows is not None else None
     writer = EpisodeWriter(
         student_dataset,
@@ -505,6 +507,7 @@ def finetune_student(
         log(f"resuming {out} at iteration {start} ({len(buffer)} episodes back in D_student)")
     out.mkdir(parents=True, exist_ok=True)
     _truncate(out / METRICS, start)
+    code = code_starts(code, start, log)  # the code of every (re)start
 
     def checkpoint(iteration: int, path: Path = ck_path) -> None:
         save_checkpoint(
@@ -528,6 +531,7 @@ def finetune_student(
                 "critic": critic.state_dict() if critic is not None else None,
                 "optim_critic": opt_critic.state_dict() if opt_critic is not None else None,
                 "rng": _rng(teacher, buffer),
+                "code": code,
                 "history": history,
                 "best": best,
             },
@@ -600,6 +604,7 @@ def finetune_student(
         "best": best,
         "last_eval": summary_eval,
         "student_dataset": str(student_dataset),
+        "code": code,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
     if interrupted:

@@ -24,6 +24,7 @@ import torch
 
 from dwmp_data.errors import ExistsError, MissingError, UsageError
 from dwmp_data.locks import DirLock
+from dwmp_data.provenance import code_starts
 from dwmp_data.sampler import FrameStore, WindowFilter, WindowSampler
 from dwmp_data.signals import StopRequest
 from dwmp_data.spec import wire_signature
@@ -148,9 +149,10 @@ def _pretrain(
     torch.manual_seed(cfg.seed + rank)
     model = build_world_model(model_cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start = 0
+    start, code = 0, []
     if resume:
         ck = load_checkpoint(ck_path)
+        code = ck.get("code", [])  # runs before 2026-12-24 did not record it
         _check_resume(ck, model_cfg, cfg, identity, world)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
@@ -161,6 +163,7 @@ def _pretrain(
             log(f"resuming {out} at step {start}")
     else:
         norm = Normalizer.fit(store, sampler.episodes)
+    code = code_starts(code, start, log if main else None)  # the code of every (re)start
     # The proprioception baselines scored beside the model at every validation, fitted once on
     # exactly this run's training episodes (with its families / splits filter).
     baselines = fit_baselines(store, sampler.episodes, norm) if main else {}
@@ -201,6 +204,7 @@ def _pretrain(
                     "model": model.state_dict(),
                     "optim": opt.state_dict(),
                     "rng": rng,
+                    "code": code,
                 },
             )
 
@@ -267,6 +271,7 @@ def _pretrain(
         "val": last_val,
         "dataset": str(dataset),
         "episodes_train": len(sampler.episodes),
+        "code": code,
     }
     if model.spectrum() is not None:
         summary["koopman_spectrum"] = model.spectrum()

@@ -58,7 +58,7 @@ def tiny_wm(tiny_dataset, tmp_path_factory):
     return out
 
 
-def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False, families=FAMILIES, **teacher):
+def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False, families=FAMILIES, log=None, **teacher):
     from dwmp_models.finetune import finetune_student
 
     return finetune_student(
@@ -69,7 +69,7 @@ def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False, f
         StudentConfig(representation=representation, hidden=32),
         families,
         resume=resume,
-        log=lambda *_: None,
+        log=log or (lambda *_: None),
         **teacher,
     )
 
@@ -138,6 +138,25 @@ def test_resume_continues_to_the_same_result(tiny_dataset, tiny_wm, tmp_path):
         assert torch.equal(p, q), n
     assert ca["history"][-1] == cb["history"][-1]  # the shorter first run also evaluated at its own end (iteration 1)
     assert content_hash(tmp_path / "full" / "student_dataset") == content_hash(tmp_path / "part" / "student_dataset")
+
+
+def test_a_run_records_the_code_of_every_start_and_says_when_it_changed(tiny_dataset, tiny_wm, tmp_path):
+    """Runs of an editable install take whatever the checkout holds when they start: the run dir
+    records it (commit, uncommitted edits) per (re)start, and a resume at other code says so."""
+    from dwmp_data.provenance import code_identity
+
+    out, one = tmp_path / "run", replace(TINY, iterations=1, eval_every=1)
+    _run(tiny_dataset, tiny_wm, out, one)
+    now = code_identity()
+    assert json.loads((out / "summary.json").read_text())["code"] == [{"from": 0, **now}]
+    ck = torch.load(out / "last.pt", weights_only=False)
+    ck["code"][-1]["commit"] = "0" * 40  # as if started at another commit
+    torch.save(ck, out / "last.pt")
+    said = []
+    _run(tiny_dataset, tiny_wm, out, replace(one, iterations=2), resume=True, log=said.append)
+    code = json.loads((out / "summary.json").read_text())["code"]
+    assert [c["from"] for c in code] == [0, 1] and code[1] == {"from": 1, **now}
+    assert any("last (re)started at commit 0000000000" in m for m in said)
 
 
 def test_bad_inputs_are_refused_before_anything_is_written(tiny_dataset, tiny_wm, tmp_path):

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from dwmp_data.provenance import code_identity
 from dwmp_data.sampler import FrameStore, WindowSampler
 from dwmp_models.batch import PROP_DIM, WINDOW_KEYS, Batch, Normalizer
 from dwmp_models.checkpoint import CheckpointError, load_checkpoint, load_world_model, save_checkpoint
@@ -143,6 +144,9 @@ def test_resume_reproduces_an_uninterrupted_run(tiny_dataset, tmp_path):
         assert torch.equal(a["model"][k], b["model"][k]), k
     rows = (tmp_path / "split" / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == [str(i) for i in range(1, 7)]
+    # the run records the code of each (re)start (dwmp_data.provenance)
+    assert [c["from"] for c in b["code"]] == [0, 3] and summary["code"] == b["code"]
+    assert b["code"][0] == {"from": 0, **code_identity()}
     val = (tmp_path / "split" / "val.jsonl").read_text()
     assert '"seen"' in val and "koopman_mse@1" in val
 
