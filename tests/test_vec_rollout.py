@@ -238,7 +238,7 @@ def test_a_student_dataset_resumes_as_one_and_refuses_unlabelled_episodes(studen
     w.write(dataclasses.replace(student_episodes[0], meta=dataclasses.replace(m, plan_index=99, seed=m.seed + 99)))
     w.close()
     assert validate(path) == [] and dataset_info(path)["episodes"] == 3
-    with pytest.raises(DatasetError, match="student dataset with teacher labels"):
+    with pytest.raises(DatasetError, match="a dataset with teacher labels"):
         EpisodeWriter(path, "local/student", "resume", teacher_action=False, log=lambda *_: None)
     # and a teacher dataset takes no labelled episodes, nor resumes as a student one
     teacher = tmp_path / "local" / "teacher"
