@@ -857,6 +857,23 @@ def _student_ceil(r: dict, args: dict) -> list[str]:
     )
 
 
+@renders("label_noise")
+def _label_noise(r: dict, args: dict) -> list[str]:
+    names = {"0": "0 (expert)", "1": "1 (mild)", "2": "2 (medium)", "3": "3 (novice)"}
+    rows = [
+        [names.get(lv, lv), num(t["episodes"]), num(t["frames"]), f"{t['mse']:.3g}", f"{t['max_abs_rad']:.3f}"]
+        for lv, t in r["levels"].items()
+    ]
+    rows.append(["all", num(sum(t["episodes"] for t in r["levels"].values())), num(r["frames"]), f"**{r['mse_all']:.3g}**", "—"])
+    out = table(["exploration level", "episodes", "frames", "executed vs label, normalised MSE", "largest gap (rad)"], rows)
+    return out + [
+        "",
+        f"`{r['dataset']}`: the executed joint targets against the exploration-free teacher's labels of the same "
+        "states (`action.teacher`), squared, in z-scores of the executed actions (the units of the student's "
+        "`bc_teacher_mse`). A student cloning the executed actions must fit this noise or keep it in its error.",
+    ]
+
+
 @renders("student_onnx_speed")
 def _student_onnx_speed(r: dict, args: dict) -> list[str]:
     target = r["target_ms"]
