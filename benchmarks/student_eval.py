@@ -48,7 +48,7 @@ PAPER = {
 #: finetune-student settings added after runs were first evaluated, with the default that reproduces
 #: those runs: left out of a run's setup at that default, so that a run trained since still counts as
 #: a seed of the same recipe.
-ADDED_AT_DEFAULT = {"nll_beta": 0.0, "nll_beta_per": "joint"}
+ADDED_AT_DEFAULT = {"nll_beta": 0.0, "nll_beta_per": "joint", "clone": "label"}
 
 
 def scenes(episodes: int, seed: int, difficulty: float) -> list[PlanItem]:
