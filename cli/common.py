@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import os
 from pathlib import Path
@@ -31,6 +32,20 @@ def friendly(fn):
             raise typer.Exit(2) from None
 
     return wrapper
+
+
+def reflow_help(app: typer.Typer) -> None:
+    """Join each paragraph of every command's docstring into one line, recursively through sub-apps.
+
+    Typer's rich help keeps a docstring's line breaks after its first paragraph, so the help broke at the
+    source's line ends instead of the terminal's width. Markdown mode would reflow too, but it eats
+    ``<walking policy>``-style placeholders as HTML.
+    """
+    for info in app.registered_commands:
+        doc = info.help or inspect.getdoc(info.callback) or ""
+        info.help = "\n\n".join(" ".join(p.split()) for p in doc.split("\n\n"))
+    for group in app.registered_groups:
+        reflow_help(group.typer_instance)
 
 
 def write_json_atomic(path: Path, data) -> None:

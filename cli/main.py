@@ -6,6 +6,7 @@ import typer
 
 from cli.assets_cmd import assets_command
 from cli.collect_cmd import collect_command
+from cli.common import reflow_help
 from cli.dataset_cmd import app as dataset_app
 from cli.eval_cmd import eval_command
 from cli.inspect_cmd import app as inspect_app
@@ -35,6 +36,7 @@ app.command("export-onnx")(export_onnx_command)
 app.command("train-bar-teacher")(train_bar_teacher_command)
 app.add_typer(dataset_app, name="dataset")
 app.add_typer(inspect_app, name="inspect")
+reflow_help(app)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,13 @@ def test_help_lists_every_command():
         assert cmd in r.stdout
 
 
+def test_help_wraps_to_the_terminal_not_the_source():
+    # Typer kept the docstring's line breaks after its first paragraph: "unless" ended a line of its own.
+    r = dwmp("collect", "--help", env={"COLUMNS": "80"})
+    assert r.returncode == 0
+    assert any("unless --no-contact-terminates" in line for line in r.stdout.splitlines()), r.stdout
+
+
 @pytest.mark.parametrize(
     "args,message",
     [
