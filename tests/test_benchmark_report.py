@@ -4,7 +4,6 @@ and the renderer must rewrite only the generated regions."""
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import subprocess
 import sys
@@ -12,16 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
+from conftest import BENCH
+from conftest import load_benchmark as _load
 
 report = _load("report")
 record = _load("_record")
@@ -115,7 +106,6 @@ def test_unpaired_markers_are_refused(text):
 
 
 # ------------------------------------------------------------------ world models (issue 11)
-sys.path.insert(0, str(BENCH))  # world_model_compare imports _record as the scripts do
 compare = _load("world_model_compare")  # its statistics and figure: standard library + matplotlib only
 
 

@@ -5,7 +5,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import collect_env
+from conftest import collect_env, load_benchmark
 
 from cli.policies import labeler_factory, policy_factory
 from dwmp_data.collect import CollectPlan, collect_to_dataset
@@ -112,15 +112,7 @@ def test_an_unlabelled_teacher_dataset_is_cloned_on_its_executed_actions(tiny_da
 
 
 def test_label_noise_benchmark_measures_the_gap_per_level(labelled, tiny_dataset):
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    bench = Path(__file__).resolve().parents[1] / "benchmarks"
-    sys.path.insert(0, str(bench))  # the script imports _record as the scripts do
-    spec = importlib.util.spec_from_file_location("label_noise", bench / "label_noise.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("label_noise")
     res = mod.label_noise(FrameStore.open(labelled))
     assert set(res["levels"]) == {"0", "3"} and sum(r["frames"] for r in res["levels"].values()) == res["frames"]
     assert res["levels"]["0"]["mse"] < 1e-9 < 1e-2 < res["levels"]["3"]["mse"]
