@@ -93,6 +93,10 @@ class DreamerRSSM(SequenceWorldModel):
     @torch.no_grad()
     def posterior(self, batch: Batch) -> dict:
         """The model state after observing each step: h, s (the posterior's probabilities, flattened), (B, T, ...)."""
+        return self._observe(batch)
+
+    def _observe(self, batch: Batch) -> dict:
+        """:meth:`posterior` with gradient: the student's features when its loss trains the encoders."""
         st = self.rssm.observe(self._embed(batch.prop, batch.depth), shift_actions(batch.action), sample=False)
         return {"h": st["h"], "s": st["s"]}
 
@@ -111,7 +115,7 @@ class DreamerRSSM(SequenceWorldModel):
         return {"depth": self.depth_dec(feat), "prop": symexp(self.prop_dec(feat))}
 
     def window_features(self, batch: Batch) -> torch.Tensor:
-        return DepthDreamer.features(self.posterior(batch))
+        return DepthDreamer.features(self._observe(batch))
 
     def initial_state(self, batch: int, device=None) -> dict:
         h, s = self.rssm.initial(batch, device)

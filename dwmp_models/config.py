@@ -261,6 +261,12 @@ class StudentConfig:
     layers: int = setting(2, "Hidden layers of the policy MLP.", min=1)
     min_std: float = setting(0.05, "Floor of the policy's std (normalised action units).", min=1e-4)
     raw_embed: int = setting(64, "raw: size of the depth embedding beside proprioception.", min=1)
+    policy_trains_encoders: bool = setting(
+        False,
+        "World-model rows: L_student's gradient also trains the world model's encoders (at --wm-lr, beside their "
+        "own loss on D_student; K, the GRU and the prior stay frozen), as raw's encoder is trained. Off: the "
+        "features are detached from the policy loss and shaped by the world model's loss alone.",
+    )
 
     def __post_init__(self):
         check_settings(self)

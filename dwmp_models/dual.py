@@ -55,6 +55,10 @@ class DualWorldModel(SequenceWorldModel):
     @torch.no_grad()
     def posterior(self, batch: Batch) -> dict:
         """The model state after observing each step: h, s (posterior mean) and z = phi(o^prop), (B, T, ...)."""
+        return self._observe(batch)
+
+    def _observe(self, batch: Batch) -> dict:
+        """:meth:`posterior` with gradient: the student's features when its loss trains the encoders."""
         z = self.koopman.encode(batch.prop)
         st = self.visual.rssm.observe(self.visual.encoder(batch.depth), shift_actions(z), sample=False)
         return {"h": st["h"], "s": st["s"], "z": z}
@@ -80,7 +84,7 @@ class DualWorldModel(SequenceWorldModel):
         return {"depth": self.visual.decoder(DepthDreamer.features(state)), "prop": self.koopman.decode(state["z"])}
 
     def window_features(self, batch: Batch) -> torch.Tensor:
-        post = self.posterior(batch)
+        post = self._observe(batch)
         return torch.cat([post["z"], post["s"], post["h"]], -1)  # Eq. (policy_input)
 
     def initial_state(self, batch: int, device=None) -> dict:

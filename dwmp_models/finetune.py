@@ -119,12 +119,18 @@ def freeze_transitions(student: Student) -> None:
             p.requires_grad_(False)
 
 
-def policy_parameters(student: Student) -> list[torch.nn.Parameter]:
-    """What L_student trains: the head, and the representation when the policy loss shapes it (raw)."""
-    params = list(student.head.parameters())
-    if student.representation.trained_by_policy_loss:
-        params += list(student.representation.parameters())
-    return params
+def policy_param_groups(student: Student, cfg: FinetuneConfig) -> list[dict]:
+    """What L_student trains: the head (and raw's own encoder) at --lr; a world model's encoders at
+    --wm-lr when the policy loss trains them too (``policy_trains_encoders``): pretrained, they move
+    at the rate their own loss moves them."""
+    rep = student.representation
+    groups = [{"params": list(student.head.parameters()), "lr": cfg.lr}]
+    if rep.trained_by_policy_loss:
+        if rep.world_model is None:
+            groups[0]["params"] += list(rep.parameters())
+        else:
+            groups.append({"params": rep.world_model.encoder_parameters(), "lr": cfg.wm_lr})
+    return groups
 
 
 # ---------------------------------------------------------------- line 3
@@ -285,7 +291,7 @@ def drawn_parts(student: Student, teacher, buffer, norm, cfg: FinetuneConfig, de
     return [
         Part(
             name,
-            after_burn_in(student.features(b), k),  # features over the whole window, then its loss steps
+            after_burn_in(student.features(b, k), k),  # features over the whole window, then its loss steps
             after_burn_in(labels, k),
             after_burn_in(b.mask, k),
             share,
@@ -455,8 +461,9 @@ def finetune_student(
     torch.manual_seed(cfg.seed)
     student = build_student(scfg, model, channels, depth_shape).to(device)
     freeze_transitions(student)
-    params = policy_parameters(student)
-    opt_pi = torch.optim.Adam(params, lr=cfg.lr)
+    groups = policy_param_groups(student, cfg)
+    params = [p for g in groups for p in g["params"]]
+    opt_pi = torch.optim.Adam(groups)
     opt_wm = torch.optim.Adam(model.encoder_parameters(), lr=cfg.wm_lr) if model is not None else None
     critic = mlp(student.representation.feature_dim, 1, scfg.hidden, scfg.layers).to(device) if cfg.lambda_rl > 0 else None
     opt_critic = torch.optim.Adam(critic.parameters(), lr=cfg.lr) if critic is not None else None

@@ -14,7 +14,8 @@ Nothing privileged reaches any of them (``Observation.privileged`` and ``.scene`
   features, ``dreamer-prop``: the Dreamer baseline's [z, h] beside the normalised proprioception, as
   vae's and raw's inputs hold it (its [z, h] alone carry the joint state too coarsely for cloning:
   benchmarks/RESULTS.md, the Dreamer row). Their features are detached from the policy loss: the
-  world model's encoders adapt by its own loss on student data (Algorithm 1, line 5).
+  world model's encoders adapt by its own loss on student data (Algorithm 1, line 5); with
+  ``StudentConfig.policy_trains_encoders`` the policy loss trains those encoders too.
 - ``raw``: direct distillation, proprioception beside a conv depth embedding trained end to end by
   the policy loss, no world model.
 
@@ -74,8 +75,9 @@ class Representation(nn.Module, abc.ABC):
         """:meth:`step` from :meth:`embedding`'s output."""
 
     @abc.abstractmethod
-    def windows(self, batch: Batch) -> torch.Tensor:
-        """x_t at every step of windows (B, T, F), each started from the initial state."""
+    def windows(self, batch: Batch, burn_in: int = 0) -> torch.Tensor:
+        """x_t at every step of windows (B, T, F), each started from the initial state; the first
+        ``burn_in`` steps without gradient (only the later ones take the policy loss)."""
 
     @property
     def world_model(self) -> WorldModel | None:
@@ -86,10 +88,11 @@ class WorldModelFeatures(Representation):
     """A world model's policy input (its ``encode_step`` / ``window_features``); ``drop_koopman``: without
     the dual model's z^prop; ``prop_beside``: the normalised proprioception put in front."""
 
-    def __init__(self, model: WorldModel, drop_koopman: bool = False, prop_beside: bool = False):
+    def __init__(self, model: WorldModel, drop_koopman: bool = False, prop_beside: bool = False, policy_trains: bool = False):
         super().__init__()
         assert not drop_koopman or model.kind == "dwmp", "dwmp-nokoopman reads a dwmp world model"
         self.model = model
+        self.trained_by_policy_loss = policy_trains  # StudentConfig.policy_trains_encoders
         self.prop_beside = prop_beside
         self._d_k = model.koopman.latent_dim if drop_koopman else 0
 
@@ -115,7 +118,9 @@ class WorldModelFeatures(Representation):
         x, state = self.model.step_embedded(state, prop, embedding, prev_action)
         return self._swap(x, prop), state
 
-    def windows(self, batch: Batch) -> torch.Tensor:
+    def windows(self, batch: Batch, burn_in: int = 0) -> torch.Tensor:
+        if burn_in and torch.is_grad_enabled():
+            return self._swap(self.model.window_features_after(batch, burn_in), batch.prop)
         return self._swap(self.model.window_features(batch), batch.prop)
 
 
@@ -148,8 +153,12 @@ class RawFeatures(Representation):
     def step_embedded(self, state, prop, embedding, prev_action):
         return self._x(prop, embedding), state
 
-    def windows(self, batch: Batch) -> torch.Tensor:
-        return self._x(batch.prop, self.encoder(batch.depth))
+    def windows(self, batch: Batch, burn_in: int = 0) -> torch.Tensor:
+        if not (burn_in and torch.is_grad_enabled()):
+            return self._x(batch.prop, self.encoder(batch.depth))
+        with torch.no_grad():  # no temporal state: the burn-in's steps cannot reach the later ones
+            head = self._x(batch.prop[:, :burn_in], self.encoder(batch.depth[:, :burn_in]))
+        return torch.cat([head, self._x(batch.prop[:, burn_in:], self.encoder(batch.depth[:, burn_in:]))], 1)
 
 
 class Student(nn.Module):
@@ -170,10 +179,13 @@ class Student(nn.Module):
         """(mean, std) of the Gaussian over normalised joint targets, any leading shape."""
         return gaussian_params(self.head(x), self.cfg.min_std)
 
-    def features(self, batch: Batch) -> torch.Tensor:
-        """x_t over windows; detached unless the policy loss trains the representation."""
-        x = self.representation.windows(batch)
-        return x if self.representation.trained_by_policy_loss else x.detach()
+    def features(self, batch: Batch, burn_in: int = 0) -> torch.Tensor:
+        """x_t over windows; without a graph unless the policy loss trains the representation, and then
+        none through the first ``burn_in`` steps (the loss reads the steps after them)."""
+        if self.representation.trained_by_policy_loss:
+            return self.representation.windows(batch, burn_in)
+        with torch.no_grad():
+            return self.representation.windows(batch)
 
     def step_nll(self, x: torch.Tensor, action: torch.Tensor, beta: float = 0.0, per: str = "joint") -> torch.Tensor:
         """-log pi(a | x) summed over the joints, per step (B, T).
@@ -367,7 +379,12 @@ def build_student(cfg: StudentConfig, model: WorldModel | None, channels: tuple[
         return Student(cfg, RawFeatures(cfg, channels, depth_shape))
     assert model is not None and model.kind == cfg.model_kind, f"{cfg.representation} reads a {cfg.model_kind} model"
     rep = cfg.representation
-    return Student(cfg, WorldModelFeatures(model, drop_koopman=rep == "dwmp-nokoopman", prop_beside=rep in PROP_BESIDE))
+    return Student(
+        cfg,
+        WorldModelFeatures(
+            model, rep == "dwmp-nokoopman", prop_beside=rep in PROP_BESIDE, policy_trains=cfg.policy_trains_encoders
+        ),
+    )
 
 
 STUDENT_FORMAT = "dwmp-student-v1"

@@ -23,6 +23,7 @@ from torch import nn
 
 from dwmp_models.batch import Batch
 from dwmp_models.config import WorldModelConfig
+from dwmp_models.depth_dreamer import shift_actions
 
 State = dict[str, torch.Tensor]
 
@@ -68,6 +69,22 @@ class WorldModel(nn.Module, abc.ABC):
     def window_features(self, batch: Batch) -> torch.Tensor:
         """x_t at every step of windows (B, T, feature_dim), each window started from :meth:`initial_state`:
         the same features :meth:`encode_step` streams (what the student is trained on offline)."""
+
+    def window_features_after(self, batch: Batch, burn_in: int) -> torch.Tensor:
+        """:meth:`window_features` with the first ``burn_in`` steps streamed without gradient (the
+        burn-in of R2D2, Kapturowski et al. 2019): a loss on the later steps trains the encoders
+        through those steps alone, at a fraction of a whole window's backward pass."""
+        B, T = batch.shape
+        assert 0 < burn_in < T, f"burn-in {burn_in} of a {T}-step window"
+        prev = shift_actions(batch.action)
+        state, xs = self.initial_state(B, batch.prop.device), []
+        for grad, (a, b) in ((False, (0, burn_in)), (True, (burn_in, T))):
+            with torch.set_grad_enabled(grad and torch.is_grad_enabled()):
+                emb = self.depth_embedding(batch.depth[:, a:b])
+                for t in range(a, b):
+                    x, state = self.step_embedded(state, batch.prop[:, t], emb[:, t - a], prev[:, t])
+                    xs.append(x)
+        return torch.stack(xs, 1)
 
     def encode_step(
         self, state: State, prop: torch.Tensor, depth: torch.Tensor, prev_action: torch.Tensor | None = None

@@ -352,3 +352,71 @@ def test_the_policy_loss_reads_the_window_after_its_burn_in_alone(tiny_dataset, 
     whole = Part("bc_teacher", student.features(b), b.action, mask, 1.0)
     got, want = student_loss(student, [part], cfg)[0], student_loss(student, [whole], cfg)[0]
     torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("trains", [False, True])
+def test_the_policy_loss_trains_the_encoders_only_when_asked(tiny_dataset, tiny_wm, trains):
+    """policy_trains_encoders: L_student's gradient reaches the world model's encoders (at --wm-lr),
+    never its transitions; off, the policy updates leave the whole world model as it was."""
+    from dwmp_data.features import MODEL_KEYS
+    from dwmp_data.sampler import FrameStore, WindowSampler
+    from dwmp_models.checkpoint import load_world_model
+    from dwmp_models.finetune import freeze_transitions, policy_param_groups, update_policy
+    from dwmp_models.replay import ReplayBuffer
+    from dwmp_models.student import build_student
+
+    model, norm, ck = load_world_model(tiny_wm)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    frozen = {n for n, p in model.named_parameters() if any(p is q for q in model.transition_parameters())}
+    torch.manual_seed(0)
+    scfg = StudentConfig(hidden=16, policy_trains_encoders=trains)
+    student = build_student(scfg, model, tuple(ck["model_config"]["channels"]), model.depth_shape)
+    freeze_transitions(student)
+    groups = policy_param_groups(student, TINY)
+    assert [g["lr"] for g in groups] == ([TINY.lr, TINY.wm_lr] if trains else [TINY.lr])
+    opt = torch.optim.Adam(groups)
+    params = [p for g in groups for p in g["params"]]
+    store = FrameStore.open(tiny_dataset, log=lambda *_: None)
+    sampler = WindowSampler(store, seq_len=TINY.seq_len, keys=MODEL_KEYS, part="train", seed=3)
+    update_policy(student, sampler, ReplayBuffer(1, TINY.seq_len), norm, opt, params, TINY, torch.device("cpu"), steps=3)
+    after = dict(model.named_parameters())
+    moved = {n for n in before if not torch.equal(before[n], after[n])}
+    assert not moved & frozen
+    assert bool(moved) == trains
+    if trains:  # the depth encoder and the Koopman encoder both take the policy's gradient
+        assert any(n.startswith("visual.encoder") for n in moved) and any(n.startswith("koopman") for n in moved)
+
+
+@pytest.mark.parametrize("representation", ["dwmp", "dreamer-prop", "vae", "raw"])
+def test_a_burn_in_without_gradient_gives_the_same_features(tiny_dataset, representation):
+    """Student.features(b, burn_in) streams the burn-in without gradient: the same x_t as the whole
+    window's features, and a loss on the later steps still reaches the encoders (for raw, with no
+    temporal state, with exactly the whole window's gradient)."""
+    from dwmp_data.features import DEPTH_KEY, MODEL_KEYS
+    from dwmp_data.sampler import FrameStore, WindowSampler
+    from dwmp_models.batch import Batch, Normalizer
+    from dwmp_models.factory import build_world_model
+    from dwmp_models.student import build_student
+
+    store = FrameStore.open(tiny_dataset, log=lambda *_: None)
+    norm = Normalizer.fit(store, store.episodes)
+    scfg = StudentConfig(representation=representation, hidden=16, policy_trains_encoders=True)
+    mcfg = WorldModelConfig(kind=scfg.model_kind or "dwmp", latent_dim=4, deter_dim=16, hidden=16, channels=(4, 8, 8, 8))
+    torch.manual_seed(0)
+    model = build_world_model(mcfg) if scfg.model_kind else None
+    student = build_student(scfg, model, mcfg.channels, tuple(store.arrays[DEPTH_KEY].shape[1:3]))
+    b = Batch.from_windows(WindowSampler(store, seq_len=6, keys=MODEL_KEYS, part="train", seed=3).sample(3), norm)
+    k = 4
+    whole, cut = student.features(b), student.features(b, k)
+    torch.testing.assert_close(cut, whole, rtol=1e-5, atol=1e-5)
+    rep = list(student.representation.parameters())
+
+    def grads(x):
+        g = torch.autograd.grad(x[:, k:].square().sum(), rep, allow_unused=True)
+        return [torch.zeros_like(p) if v is None else v for p, v in zip(rep, g)]
+
+    got = grads(cut)
+    assert any(v.abs().sum() > 0 for v in got)
+    if representation == "raw":
+        for want, g in zip(grads(whole), got):
+            torch.testing.assert_close(g, want, rtol=1e-4, atol=1e-6)
