@@ -658,6 +658,22 @@ def _train_step_speed(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("student_update_speed")
+def _student_update_speed(r: dict, args: dict) -> list[str]:
+    vs = r["variants"]
+    rows = [[name, *[f"{t[v] * 1e3:.1f}" for v in vs], f"{t[vs[0]] / t[vs[1]]:.2f}"] for name, t in r["rows"].items()]
+    d = r["detached"]
+    wm = f"`{r['world_model']}`" if r["world_model"] else "random weights"
+    return table(["student", *[f"{v} (ms)" for v in vs], "speed-up"], rows) + [
+        "",
+        f"Milliseconds per policy update (features, Gaussian NLL on the {r['seq_len'] - r['burn_in']} steps after the "
+        f"burn-in of {r['burn_in']}, backward, Adam), best of interleaved blocks, one CPU thread, batch {r['batch']} × "
+        f"seq {r['seq_len']} windows of `{r['dataset']}`, world model {wm}. The default detached dwmp row for "
+        f"comparison: {d['pool encoding'] * 1e3:.1f} ms to encode a batch of windows for the pool (once per "
+        f"iteration), {d['head step'] * 1e3:.2f} ms per head-only step.",
+    ]
+
+
 @renders("camera_reprojection")
 def _camera_reprojection(r: dict, args: dict) -> list[str]:
     rows = [
@@ -929,6 +945,7 @@ LIBS = {
     "student_table": (),
     "student_onnx_speed": ("torch", "onnxruntime"),
     "train_step_speed": ("torch",),
+    "student_update_speed": ("torch",),
 }
 
 
