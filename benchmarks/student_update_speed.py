@@ -21,9 +21,9 @@ from pathlib import Path
 
 import _record
 import torch
+from train_step_speed import add_window_args, window_sampler
 
-from dwmp_data.sampler import FrameStore, WindowSampler
-from dwmp_models.batch import WINDOW_KEYS, Batch, Normalizer
+from dwmp_models.batch import Batch, Normalizer
 from dwmp_models.checkpoint import load_world_model
 from dwmp_models.config import StudentConfig, WorldModelConfig
 from dwmp_models.factory import build_world_model
@@ -61,20 +61,13 @@ def best_of(fns: dict, blocks: int, steps: int) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", type=Path, default=Path("datasets/local/demo_teacher"))
+    add_window_args(ap, steps=5)
     ap.add_argument("--world-model", type=Path, default=None, help="a dwmp pretrain run (default: random weights)")
-    ap.add_argument("--batch", type=int, default=32, help="windows per update (finetune-student's --batch)")
-    ap.add_argument("--seq-len", type=int, default=32)
     ap.add_argument("--burn-in", type=int, default=24)
-    ap.add_argument("--blocks", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=5, help="updates per block")
     _record.add_results_arg(ap, "student_update_speed")
     args = ap.parse_args()
     clock = _record.start()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    store = FrameStore.open(args.dataset)
-    s = WindowSampler(store, seq_len=args.seq_len, keys=WINDOW_KEYS, part="all", seed=0)
+    store, s = window_sampler(args)
     if args.world_model is not None:
         model, norm, ck = load_world_model(args.world_model)
         channels = tuple(ck["model_config"]["channels"])

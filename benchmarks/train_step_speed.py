@@ -98,20 +98,30 @@ def model_rows(kind: str, b: Batch, blocks: int, steps: int) -> dict:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_window_args(ap: argparse.ArgumentParser, steps: int) -> None:
+    """The options of a benchmark timed on one batch of real windows, interleaved blocks."""
     ap.add_argument("--dataset", type=Path, default=Path("datasets/local/demo_teacher"))
     ap.add_argument("--batch", type=int, default=32, help="windows per step (finetune-student's --batch)")
     ap.add_argument("--seq-len", type=int, default=32)
     ap.add_argument("--blocks", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=3, help="calls per block")
-    _record.add_results_arg(ap, "train_step_speed")
-    args = ap.parse_args()
-    clock = _record.start()
+    ap.add_argument("--steps", type=int, default=steps, help="calls per block")
+
+
+def window_sampler(args) -> tuple[FrameStore, WindowSampler]:
+    """One thread, seed 0, and the dataset's windows (the sampler that draws the timed batch)."""
     torch.set_num_threads(1)
     torch.manual_seed(0)
     store = FrameStore.open(args.dataset)
-    s = WindowSampler(store, seq_len=args.seq_len, keys=WINDOW_KEYS, part="all", seed=0)
+    return store, WindowSampler(store, seq_len=args.seq_len, keys=WINDOW_KEYS, part="all", seed=0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_window_args(ap, steps=3)
+    _record.add_results_arg(ap, "train_step_speed")
+    args = ap.parse_args()
+    clock = _record.start()
+    store, s = window_sampler(args)
     norm = Normalizer.fit(store, s.episodes)
     b = Batch.from_windows(s.sample(args.batch), norm)
     repeats = float((b.depth[:, 1:] == b.depth[:, :-1]).flatten(2).all(-1).float().mean())
