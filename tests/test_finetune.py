@@ -58,7 +58,9 @@ def tiny_wm(tiny_dataset, tmp_path_factory):
     return out
 
 
-def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False, families=FAMILIES, log=None, **teacher):
+def _run(
+    tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False, families=FAMILIES, log=None, trains=False, **teacher
+):
     from dwmp_models.finetune import finetune_student
 
     return finetune_student(
@@ -66,7 +68,7 @@ def _run(tiny_dataset, wm, out, cfg=TINY, representation="dwmp", resume=False, f
         wm,
         out,
         cfg,
-        StudentConfig(representation=representation, hidden=32),
+        StudentConfig(representation=representation, hidden=32, policy_trains_encoders=trains),
         families,
         resume=resume,
         log=log or (lambda *_: None),
@@ -124,14 +126,15 @@ def test_finetune_runs_algorithm_1_and_keeps_the_transitions_frozen(tiny_dataset
     assert any(not torch.equal(p, adapted[n]) for n, p in wm.named_parameters() if id(p) not in frozen)
 
 
-def test_resume_continues_to_the_same_result(tiny_dataset, tiny_wm, tmp_path):
+@pytest.mark.parametrize("trains", [False, True], ids=["detached", "policy-trains-encoders"])
+def test_resume_continues_to_the_same_result(tiny_dataset, tiny_wm, tmp_path, trains):
     from dwmp_data.dataset_check import content_hash
     from dwmp_models.student import load_student
 
     cfg = replace(TINY, iterations=3, eval_every=3)
-    _run(tiny_dataset, tiny_wm, tmp_path / "full", cfg)
-    _run(tiny_dataset, tiny_wm, tmp_path / "part", replace(cfg, iterations=1))
-    _run(tiny_dataset, tiny_wm, tmp_path / "part", cfg, resume=True)
+    _run(tiny_dataset, tiny_wm, tmp_path / "full", cfg, trains=trains)
+    _run(tiny_dataset, tiny_wm, tmp_path / "part", replace(cfg, iterations=1), trains=trains)
+    _run(tiny_dataset, tiny_wm, tmp_path / "part", cfg, resume=True, trains=trains)
     a, _, ca = load_student(tmp_path / "full", "last")
     b, _, cb = load_student(tmp_path / "part", "last")
     for (n, p), q in zip(a.state_dict().items(), b.state_dict().values()):
