@@ -271,6 +271,11 @@ class StudentConfig:
     def __post_init__(self):
         check_settings(self)
         check_choice(self.representation, REPRESENTATIONS, "representation")
+        if self.policy_trains_encoders and self.model_kind is None:
+            raise UsageError(
+                f"--policy-trains-encoders is for a world model's encoders; --representation {self.representation} "
+                "has none (its own encoder is trained by the policy loss already)"
+            )
 
     @property
     def model_kind(self) -> str | None:

@@ -368,6 +368,8 @@ def test_the_policy_loss_trains_the_encoders_only_when_asked(tiny_dataset, tiny_
     from dwmp_models.replay import ReplayBuffer
     from dwmp_models.student import build_student
 
+    with pytest.raises(DwmpError, match="has none"):
+        StudentConfig(representation="raw", policy_trains_encoders=True)
     model, norm, ck = load_world_model(tiny_wm)
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
     frozen = {n for n, p in model.named_parameters() if any(p is q for q in model.transition_parameters())}
@@ -403,7 +405,7 @@ def test_a_burn_in_without_gradient_gives_the_same_features(tiny_dataset, repres
 
     store = FrameStore.open(tiny_dataset, log=lambda *_: None)
     norm = Normalizer.fit(store, store.episodes)
-    scfg = StudentConfig(representation=representation, hidden=16, policy_trains_encoders=True)
+    scfg = StudentConfig(representation=representation, hidden=16, policy_trains_encoders=representation != "raw")
     mcfg = WorldModelConfig(kind=scfg.model_kind or "dwmp", latent_dim=4, deter_dim=16, hidden=16, channels=(4, 8, 8, 8))
     torch.manual_seed(0)
     model = build_world_model(mcfg) if scfg.model_kind else None
