@@ -16,12 +16,11 @@ head-only steps: per window of the pool plus per step).
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import _record
 import torch
-from train_step_speed import add_window_args, window_sampler
+from train_step_speed import add_window_args, best_of, window_sampler
 
 from dwmp_models.batch import Batch, Normalizer
 from dwmp_models.checkpoint import load_world_model
@@ -45,18 +44,6 @@ def update_fn(student, b: Batch, burn_in: int, cut: bool):
         opt.step()
 
     return step
-
-
-def best_of(fns: dict, blocks: int, steps: int) -> dict[str, float]:
-    best = dict.fromkeys(fns, float("inf"))
-    for _ in range(blocks):
-        for name, fn in fns.items():
-            fn()  # warm
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                fn()
-            best[name] = min(best[name], (time.perf_counter() - t0) / steps)
-    return best
 
 
 def main() -> None:

@@ -64,18 +64,24 @@ def variant(model: torch.nn.Module, name: str):
             d.net.to(memory_format=torch.channels_last)
 
 
-def timed(model, fn, blocks: int, steps: int) -> dict[str, float]:
-    """Best seconds per call of each variant over interleaved blocks of ``steps`` calls."""
-    best = dict.fromkeys(VARIANTS, float("inf"))
+def best_of(fns: dict, blocks: int, steps: int, context=lambda name: contextlib.nullcontext()) -> dict[str, float]:
+    """Best seconds per call of each named function over interleaved blocks of ``steps`` calls, each
+    block inside ``context(name)``."""
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(blocks):
-        for name in VARIANTS:
-            with variant(model, name):
+        for name, fn in fns.items():
+            with context(name):
                 fn()  # warm
                 t0 = time.perf_counter()
                 for _ in range(steps):
                     fn()
                 best[name] = min(best[name], (time.perf_counter() - t0) / steps)
     return best
+
+
+def timed(model, fn, blocks: int, steps: int) -> dict[str, float]:
+    """Best seconds per call of each variant over interleaved blocks of ``steps`` calls."""
+    return best_of(dict.fromkeys(VARIANTS, fn), blocks, steps, context=lambda name: variant(model, name))
 
 
 def model_rows(kind: str, b: Batch, blocks: int, steps: int) -> dict:
