@@ -139,7 +139,13 @@ def _wait_for_episodes(path, n, proc, timeout=300):
         if proc.poll() is not None:
             pytest.fail(f"collect ended early: {proc.communicate()[1][-2000:]}")
         if ck.exists():
-            info = json.loads((path / "meta" / "info.json").read_text())
+            # The checkpointed state, not the live info.json: lerobot rewrites that one in place, so a
+            # poll can read it half-written; the record and its snapshot are committed by renames.
+            try:
+                snap = json.loads(ck.read_text())["snapshot"]
+                info = json.loads((path / "meta" / "dwmp_checkpoint" / snap / "info.json").read_text())
+            except FileNotFoundError:  # a newer checkpoint dropped that snapshot meanwhile: poll again
+                continue
             if info.get("total_episodes", 0) >= n:
                 return
         time.sleep(0.05)
