@@ -425,3 +425,28 @@ def test_a_burn_in_without_gradient_gives_the_same_features(tiny_dataset, repres
     if representation == "raw":
         for want, g in zip(grads(whole), got):
             torch.testing.assert_close(g, want, rtol=1e-4, atol=1e-6)
+
+
+def test_the_average_of_evaluated_checkpoints_is_their_mean_and_loads(tiny_dataset, tiny_wm, tmp_path):
+    """benchmarks/student_average.py: SWA over a run's evals/, a student checkpoint like any other."""
+    from conftest import load_benchmark
+
+    from dwmp_models.student import load_student
+
+    out = tmp_path / "run"
+    _run(tiny_dataset, tiny_wm, out, cfg=replace(TINY, eval_every=1, lambda_rl=0.0, explore_std=0.0))
+    avg = load_benchmark("student_average").average(out, [1, 2])
+    one, two = (torch.load(out / "evals" / f"it000{i}.pt", weights_only=False)["student"] for i in (1, 2))
+    moved = [k for k in one if torch.is_floating_point(one[k]) and not torch.equal(one[k], two[k])]
+    assert moved, "the policy moved between the two iterations"
+    for k in one:
+        want = (one[k] + two[k]) / 2 if torch.is_floating_point(one[k]) else two[k]
+        assert torch.allclose(avg["student"][k], want, atol=1e-7), k
+    from dwmp_models.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "avg.pt", avg)
+    student, _, ck = load_student(tmp_path / "avg.pt")
+    assert ck["averaged_iterations"] == [1, 2]
+    assert all(torch.equal(p, avg["student"][k]) for k, p in student.state_dict().items())
+    with pytest.raises(SystemExit, match=r"it0003\.pt"):
+        load_benchmark("student_average").average(out, [2, 3])
