@@ -787,6 +787,35 @@ def _student_table(r: dict, args: dict) -> list[str]:
     ]
 
 
+@renders("student_select")
+def _student_select(r: dict, args: dict) -> list[str]:
+    rows = []
+    for it, x in r["iterations"].items():
+        t = x["table"]
+        cells = [f"{t[s][f]['clean_success']:.2f}" for f in ("ceil", "narrow") for s in ("seen", "unseen")]
+        mark = ["chosen"] if int(it) == r["chosen"] else []
+        mark += ["best.pt"] if int(it) == r["best_pt_iteration"] else []
+        train = x["training_clean_success"]
+        rows.append(
+            [
+                it,
+                f"**{x['clean_success']:.3f}** / {x['success']:.3f}",
+                *cells,
+                "—" if train is None else f"{train:.3f}",
+                ", ".join(mark),
+            ]
+        )
+    head = ["iteration", "validation: clean / with contacts", "ceil seen", "ceil unseen", "narrow seen", "narrow unseen"]
+    return table([*head, "training evaluation (clean)", ""], rows) + [
+        "",
+        f"`{r['run']}`: every kept checkpoint on {r['episodes']} validation scenes per family and split (seeds from "
+        f"{args.get('seed', 1_000_000):,}; the test scenes start at 2,000,000); clean success the mean over the ten cells, "
+        f"ceil and narrow cells shown (the bar families' clean cells are the teacher's 0.00). Chosen by finetune-student's "
+        f"rule: iteration {r['chosen']} (best.pt, from the training evaluations: iteration {r['best_pt_iteration']}), "
+        f"copied to `{r['out']}`.",
+    ]
+
+
 @renders("student_lateral")
 def _student_lateral(r: dict, args: dict) -> list[str]:
     def cell(s: dict) -> str:
@@ -943,6 +972,7 @@ LIBS = {
     "student_slit": ("mujoco", "torch", "onnxruntime"),
     "student_ceil": ("mujoco", "torch", "onnxruntime"),
     "student_table": (),
+    "student_select": ("mujoco", "torch", "onnxruntime"),
     "student_onnx_speed": ("torch", "onnxruntime"),
     "train_step_speed": ("torch",),
     "student_update_speed": ("torch",),

@@ -450,3 +450,41 @@ def test_the_average_of_evaluated_checkpoints_is_their_mean_and_loads(tiny_datas
     assert all(torch.equal(p, avg["student"][k]) for k, p in student.state_dict().items())
     with pytest.raises(SystemExit, match=r"it0003\.pt"):
         load_benchmark("student_average").average(out, [2, 3])
+
+
+def test_a_longer_validation_chooses_among_the_kept_checkpoints_and_never_overwrites(
+    tiny_dataset, tiny_wm, tmp_path, monkeypatch
+):
+    """benchmarks/student_select.py: every evals/ checkpoint on validation scenes, the best by
+    finetune-student's rule copied out; a taken --out or an iteration never kept is refused."""
+    from conftest import load_benchmark
+
+    sel = load_benchmark("student_select")
+    assert sel.choose({5: (0.5, 0.9), 10: (0.5, 0.9), 15: (0.4, 1.0)}) == 5, "a tie goes to the earlier iteration"
+    assert sel.choose({5: (0.5, 0.8), 10: (0.5, 0.9)}) == 10, "then success with contacts allowed breaks it"
+
+    run = tmp_path / "run"
+    _run(tiny_dataset, tiny_wm, run, cfg=replace(TINY, eval_every=1, lambda_rl=0.0, explore_std=0.0))
+    out, res = tmp_path / "sel" / "chosen.pt", tmp_path / "sel.json"
+    argv = ["student_select.py", str(run), "--episodes", "1", "--envs", "4", "--max-episode-s", "0.6", "--results", str(res)]
+    monkeypatch.setattr("sys.argv", [*argv, "--out", str(out)])
+    sel.main()
+    rec = json.loads(res.read_text())["results"]
+    assert sorted(rec["iterations"]) == ["1", "2"] and rec["best_pt_iteration"] in (1, 2)
+    got = {int(k): (v["clean_success"], v["success"]) for k, v in rec["iterations"].items()}
+    assert rec["chosen"] == sel.choose(got)
+    for v in rec["iterations"].values():  # every family and split, one validation episode each
+        assert {f: c["episodes"] for f, c in v["table"]["unseen"].items()} == {f: 1 for f in rec["families"]}
+        assert v["training_clean_success"] is not None
+    assert out.read_bytes() == (run / "evals" / f"it{rec['chosen']:04d}.pt").read_bytes()
+    region = load_benchmark("report").render(json.loads(res.read_text()), "sel")  # RESULTS.md's table of it
+    assert f"iteration {rec['chosen']} (best.pt" in region and "| chosen" in region
+
+    before = out.read_bytes()
+    with pytest.raises(SystemExit, match="exists"):
+        sel.main()
+    assert out.read_bytes() == before
+    monkeypatch.setattr("sys.argv", [*argv, "--out", str(tmp_path / "other.pt"), "--iterations", "2,3"])
+    with pytest.raises(SystemExit, match=r"iteration\(s\) \[3\]"):
+        sel.main()
+    assert not (tmp_path / "other.pt").exists()
