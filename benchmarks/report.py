@@ -806,11 +806,14 @@ def _student_select(r: dict, args: dict) -> list[str]:
             ]
         )
     head = ["iteration", "validation: clean / with contacts", "ceil seen", "ceil unseen", "narrow seen", "narrow unseen"]
+    rest = sorted({f for x in r["iterations"].values() for s in x["table"].values() for f in s} - {"ceil", "narrow"})
+    top = max((x["table"][s][f]["clean_success"] for x in r["iterations"].values() for s in x["table"] for f in rest), default=0)
+    others = f"clean success of {', '.join(rest)}: at most {top:.2f} in any cell" if rest else "no other family"
     return table([*head, "training evaluation (clean)", ""], rows) + [
         "",
         f"`{r['run']}`: every kept checkpoint on {r['episodes']} validation scenes per family and split (seeds from "
-        f"{args.get('seed', 1_000_000):,}; the test scenes start at 2,000,000); clean success the mean over the ten cells, "
-        f"ceil and narrow cells shown (the bar families' clean cells are the teacher's 0.00). Chosen by finetune-student's "
+        f"{args.get('seed', 1_000_000):,}; the test scenes start at 2,000,000); clean success the mean over every family and "
+        f"split, ceil and narrow shown ({others}). Chosen by finetune-student's "
         f"rule: iteration {r['chosen']} (best.pt, from the training evaluations: iteration {r['best_pt_iteration']}), "
         f"copied to `{r['out']}`.",
     ]
