@@ -73,8 +73,13 @@ def main() -> None:
     kept = kept_iterations(args.run)
     if not kept:
         raise SystemExit(f"{args.run} has no evaluated checkpoints in {EVALS}/ (finetune-student keeps them with --keep-evals)")
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes must be at least 1, got {args.episodes}")
     if args.iterations:
-        want = [int(i) for i in args.iterations.split(",")]
+        try:
+            want = [int(i) for i in args.iterations.split(",")]
+        except ValueError:
+            raise SystemExit(f"--iterations takes comma-separated integers, got {args.iterations!r}") from None
         missing = [i for i in want if i not in kept]
         if missing:
             raise SystemExit(f"{args.run} kept no checkpoint of iteration(s) {missing}; kept: {sorted(kept)}")

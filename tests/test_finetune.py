@@ -487,4 +487,7 @@ def test_a_longer_validation_chooses_among_the_kept_checkpoints_and_never_overwr
     monkeypatch.setattr("sys.argv", [*argv, "--out", str(tmp_path / "other.pt"), "--iterations", "2,3"])
     with pytest.raises(SystemExit, match=r"iteration\(s\) \[3\]"):
         sel.main()
+    monkeypatch.setattr("sys.argv", [*argv, "--out", str(tmp_path / "other.pt"), "--iterations", "2,x"])
+    with pytest.raises(SystemExit, match="comma-separated integers"):
+        sel.main()
     assert not (tmp_path / "other.pt").exists()
