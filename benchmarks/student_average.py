@@ -46,7 +46,10 @@ def main() -> None:
     args = ap.parse_args()
     if args.out.exists():
         raise SystemExit(f"{args.out} already exists; choose another --out")
-    its = [int(i) for i in args.iterations.split(",")]
+    try:
+        its = [int(i) for i in args.iterations.split(",")]
+    except ValueError:
+        raise SystemExit(f"--iterations takes comma-separated integers, got {args.iterations!r}") from None
     ck = average(args.run, its)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(args.out, ck)

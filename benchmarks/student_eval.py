@@ -50,6 +50,9 @@ PAPER = {
 #: a seed of the same recipe.
 ADDED_AT_DEFAULT = {"nll_beta": 0.0, "nll_beta_per": "joint", "clone": "label"}
 
+#: The test scenes' first seed: apart from finetune-student's validation scenes (EVAL_SEED, 1,000,000 on).
+TEST_SEED = 2_000_000
+
 
 def scenes(episodes: int, seed: int, difficulty: float) -> list[PlanItem]:
     """``episodes`` scenes per family and split; scene seed ``seed + k``: the scenes ``rollout.evaluate``
@@ -124,7 +127,7 @@ def add_scene_args(ap, episodes: int, what: str, pooled: bool = False) -> None:
     )
     ap.add_argument("--student", action="append", default=[], help=student)
     ap.add_argument("--episodes", type=int, default=episodes, help=what)
-    ap.add_argument("--seed", type=int, default=2_000_000)
+    ap.add_argument("--seed", type=int, default=TEST_SEED)
     ap.add_argument("--difficulty", type=float, default=0.0)
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--max-episode-s", type=float, default=30.0)

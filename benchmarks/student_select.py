@@ -23,13 +23,13 @@ import time
 from pathlib import Path
 
 import _record
-from student_eval import scenes, table_of
+from student_eval import TEST_SEED, scenes, table_of
 
 from dwmp_data.rollout import EpisodeResult
 from dwmp_data.sim.env import EnvConfig
 from dwmp_data.sim.scenes import FAMILIES, SPLITS
 from dwmp_data.vec_rollout import run_episodes
-from dwmp_models.finetune import EVAL_SEED, EVALS, METRICS
+from dwmp_models.finetune import EVAL_SEED, EVALS, METRICS, mean_success
 from dwmp_models.student import BEST, StudentBatchPolicy, load_student, torch_threads
 
 
@@ -44,11 +44,6 @@ def training_scores(run: Path) -> dict[int, float]:
     f = run / METRICS
     rows = [json.loads(ln) for ln in f.read_text().splitlines() if ln] if f.is_file() else []
     return {r["iteration"]: r["eval_clean_success"] for r in rows if "eval_clean_success" in r}
-
-
-def mean_of(table: dict, key: str) -> float:
-    vals = [cell[key] for split in table.values() for cell in split.values()]
-    return sum(vals) / len(vals)
 
 
 def choose(scores: dict[int, tuple[float, float]]) -> int:
@@ -86,8 +81,8 @@ def main() -> None:
         kept = {i: kept[i] for i in want}
     if args.out.exists():
         raise SystemExit(f"{args.out} exists; choose another --out (nothing is overwritten)")
-    if args.seed + args.episodes > 2_000_000:
-        raise SystemExit("validation scenes would reach the test scenes' seeds (2,000,000): lower --seed or --episodes")
+    if args.seed + args.episodes > TEST_SEED:
+        raise SystemExit(f"validation scenes would reach the test scenes' seeds ({TEST_SEED:,}): lower --seed or --episodes")
 
     clock = _record.start()
     items = scenes(args.episodes, args.seed, args.difficulty)
@@ -100,7 +95,7 @@ def main() -> None:
         with torch_threads(1):
             eps = run_episodes(StudentBatchPolicy(student, norm, args.envs, engine=args.engine), items, env_cfg, args.envs, 2)
         table = table_of([EpisodeResult.of(e.meta) for e in eps])
-        scores[it] = (mean_of(table, "clean_success"), mean_of(table, "success"))
+        scores[it] = (mean_success(table), mean_success(table, "success"))
         rows[str(it)] = {
             "table": table,
             "clean_success": scores[it][0],
