@@ -368,17 +368,32 @@ class FinetuneConfig:
     awr_max_weight: float = setting(20.0, "Clip of the AWR weights.", min=1.0)
     lr: float = setting(3e-4, "Adam learning rate of the policy (and of the raw representation's encoder).", min=0.0)
     wm_lr: float = setting(1e-4, "Adam learning rate of the world model's encoders on D_student.", min=0.0)
+    lr_final: float = setting(
+        1.0,
+        "L_student's learning rates (--lr, and --wm-lr for encoders the policy loss trains) at the last iteration, as "
+        "a share of their start: a cosine from 1 at iteration 1 (the warm start at full rate) to this at --iterations "
+        "(1: constant, the paper's silence). Evaluated iterations swing from 1.00 to 0.00 in a cell five iterations "
+        "apart; a falling rate is the field's cure for a late policy that will not settle. The schedule is over "
+        "--iterations: a --resume with more iterations changes the rates still to come.",
+        min=0.0,
+        max=1.0,
+    )
     grad_clip: float = setting(100.0, "Clip gradient norms at this.", min=0.0)
     buffer_frames: int = setting(
         200_000, "Capacity of the replay buffer D_student in frames (oldest episodes leave first).", min=1
     )
     max_episode_s: float = setting(30.0, "Episode time limit in seconds (training and evaluation).", min=0.1)
     eval_every: int = setting(10, "Evaluate on every family, seen and unseen, every N iterations (and at the end).", min=1)
-    eval_episodes: int = setting(4, "Evaluation episodes per family and split.", min=1)
+    eval_episodes: int = setting(
+        12,
+        "Evaluation episodes per family and split (best.pt is chosen on them). 12: evaluated iterations differ by "
+        "0.05-0.1 in clean success, which 4 a cell (the earlier default) cannot rank (RESULTS.md, 'Which checkpoint').",
+        min=1,
+    )
     keep_evals: bool = setting(
         True,
-        "Keep every evaluated iteration's checkpoint as OUT/evals/itNNNN.pt (~8 MB each): best.pt is chosen on "
-        "--eval-episodes a cell, too few to rank close iterations, so a longer evaluation can choose afterwards.",
+        "Keep every evaluated iteration's checkpoint as OUT/evals/itNNNN.pt (~8 MB each), so that a longer "
+        "evaluation can choose among them afterwards (benchmarks/student_select.py).",
     )
     seed: int = setting(0, "Seed for weights, batches and the scene plan (same seed, same run).", min=0)
     device: str = setting("cpu", "cpu | cuda (the networks; the simulation runs on the CPU).")

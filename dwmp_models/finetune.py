@@ -133,6 +133,24 @@ def policy_param_groups(student: Student, cfg: FinetuneConfig) -> list[dict]:
     return groups
 
 
+def lr_scale(cfg: FinetuneConfig, iteration: int) -> float:
+    """--lr-final's cosine: 1 at iteration 1, ``lr_final`` at ``iterations``."""
+    if cfg.iterations <= 1:
+        return 1.0
+    progress = min(1.0, (iteration - 1) / (cfg.iterations - 1))
+    return cfg.lr_final + (1.0 - cfg.lr_final) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def set_policy_lr(opt, base_lrs: list[float], cfg: FinetuneConfig, iteration: int) -> float:
+    """Every L_student group (``policy_param_groups``' order) at its start rate times ``lr_scale``;
+    returns the policy head's rate. The start rates come from the settings, not from the optimiser,
+    whose groups a resumed checkpoint overwrites."""
+    scale = lr_scale(cfg, iteration)
+    for g, base in zip(opt.param_groups, base_lrs, strict=True):
+        g["lr"] = base * scale
+    return opt.param_groups[0]["lr"]
+
+
 # ---------------------------------------------------------------- line 3
 def iteration_items(plan: CollectPlan, cfg: FinetuneConfig, iteration: int) -> list[PlanItem]:
     n = cfg.episodes_per_iter
@@ -464,6 +482,7 @@ def finetune_student(
     groups = policy_param_groups(student, cfg)
     params = [p for g in groups for p in g["params"]]
     opt_pi = torch.optim.Adam(groups)
+    base_lrs = [g["lr"] for g in groups]
     opt_wm = torch.optim.Adam(model.encoder_parameters(), lr=cfg.wm_lr) if model is not None else None
     critic = mlp(student.representation.feature_dim, 1, scfg.hidden, scfg.layers).to(device) if cfg.lambda_rl > 0 else None
     opt_critic = torch.optim.Adam(critic.parameters(), lr=cfg.lr) if critic is not None else None
@@ -560,6 +579,7 @@ def finetune_student(
             store(buffer, writer, episodes, written)  # line 4
             t1 = time.perf_counter()
             wm_terms = update_world_model(model, buffer, norm, opt_wm, cfg, device)  # line 5
+            policy_lr = set_policy_lr(opt_pi, base_lrs, cfg, it)
             pi_terms = update_policy(
                 student, teacher, buffer, norm, opt_pi, params, cfg, device, None, critic, opt_critic
             )  # line 6
@@ -574,6 +594,7 @@ def finetune_student(
                 "train_clean_success": float(np.mean([is_clean_success(e.meta.outcome, e.meta.contact_steps) for e in episodes])),
                 "buffer_frames": buffer.frames,
                 "beta": beta,
+                "policy_lr": policy_lr,
                 "val_depth_mse": val_depth_mse(model, val),
                 **warm,
                 **wm_terms,

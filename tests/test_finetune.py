@@ -131,8 +131,10 @@ def test_resume_continues_to_the_same_result(tiny_dataset, tiny_wm, tmp_path, tr
     from dwmp_data.dataset_check import content_hash
     from dwmp_models.student import load_student
 
-    cfg = replace(TINY, iterations=3, eval_every=3)
+    cfg = replace(TINY, iterations=3, eval_every=3, lr_final=0.1)  # the falling rate resumes where it was too
     _run(tiny_dataset, tiny_wm, tmp_path / "full", cfg, trains=trains)
+    rows = [json.loads(ln) for ln in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    np.testing.assert_allclose([r["policy_lr"] for r in rows], [TINY.lr, 0.55 * TINY.lr, 0.1 * TINY.lr])
     _run(tiny_dataset, tiny_wm, tmp_path / "part", replace(cfg, iterations=1), trains=trains)
     _run(tiny_dataset, tiny_wm, tmp_path / "part", cfg, resume=True, trains=trains)
     a, _, ca = load_student(tmp_path / "full", "last")
@@ -141,6 +143,23 @@ def test_resume_continues_to_the_same_result(tiny_dataset, tiny_wm, tmp_path, tr
         assert torch.equal(p, q), n
     assert ca["history"][-1] == cb["history"][-1]  # the shorter first run also evaluated at its own end (iteration 1)
     assert content_hash(tmp_path / "full" / "student_dataset") == content_hash(tmp_path / "part" / "student_dataset")
+
+
+def test_the_learning_rates_fall_on_a_cosine_from_the_settings_not_the_optimiser():
+    """Head and encoder groups scale together; a resumed optimiser's stored rates do not leak in."""
+    from dwmp_models.finetune import lr_scale, set_policy_lr
+
+    cfg = FinetuneConfig(iterations=5, lr_final=0.2)
+    assert [round(lr_scale(cfg, i), 6) for i in (1, 3, 5, 9)] == [1.0, 0.6, 0.2, 0.2]
+    assert {lr_scale(FinetuneConfig(iterations=5), i) for i in range(1, 6)} == {1.0}
+    assert lr_scale(FinetuneConfig(iterations=1, lr_final=0.2), 1) == 1.0
+    head, enc = torch.nn.Parameter(torch.zeros(2)), torch.nn.Parameter(torch.zeros(2))
+    opt = torch.optim.Adam([{"params": [head], "lr": cfg.lr}, {"params": [enc], "lr": cfg.wm_lr}])
+    opt.param_groups[0]["lr"] = 1.0  # as a checkpoint's optimiser state would set it
+    assert set_policy_lr(opt, [cfg.lr, cfg.wm_lr], cfg, 5) == pytest.approx(0.2 * cfg.lr)
+    assert opt.param_groups[1]["lr"] == pytest.approx(0.2 * cfg.wm_lr)
+    with pytest.raises(DwmpError, match="lr_final"):
+        FinetuneConfig(lr_final=1.5)
 
 
 def test_a_run_records_the_code_of_every_start_and_says_when_it_changed(tiny_dataset, tiny_wm, tmp_path):
