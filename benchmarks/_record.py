@@ -28,6 +28,14 @@ RESULTS_DIR = BENCH_DIR / "results"
 PACKAGES = ("mujoco", "onnxruntime", "torch", "numpy", "lerobot", "datasets", "rerun-sdk", "mcap", "mcap-ros2-support")
 
 
+def int_list(text: str, option: str) -> list[int]:
+    """A comma-separated list of integers from the command line, or one message naming the option."""
+    try:
+        return [int(i) for i in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"{option} takes comma-separated integers, got {text!r}") from None
+
+
 def add_results_arg(ap, name: str) -> None:
     ap.add_argument(
         "--results",

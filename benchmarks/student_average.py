@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import _record
 import torch
 
 from dwmp_models.checkpoint import read_checkpoint, save_checkpoint
@@ -46,10 +47,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.out.exists():
         raise SystemExit(f"{args.out} already exists; choose another --out")
-    try:
-        its = [int(i) for i in args.iterations.split(",")]
-    except ValueError:
-        raise SystemExit(f"--iterations takes comma-separated integers, got {args.iterations!r}") from None
+    its = _record.int_list(args.iterations, "--iterations")
     ck = average(args.run, its)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(args.out, ck)

@@ -71,10 +71,7 @@ def main() -> None:
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be at least 1, got {args.episodes}")
     if args.iterations:
-        try:
-            want = [int(i) for i in args.iterations.split(",")]
-        except ValueError:
-            raise SystemExit(f"--iterations takes comma-separated integers, got {args.iterations!r}") from None
+        want = _record.int_list(args.iterations, "--iterations")
         missing = [i for i in want if i not in kept]
         if missing:
             raise SystemExit(f"{args.run} kept no checkpoint of iteration(s) {missing}; kept: {sorted(kept)}")
