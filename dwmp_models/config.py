@@ -373,7 +373,8 @@ class FinetuneConfig:
         "L_student's learning rates (--lr, and --wm-lr for encoders the policy loss trains) at the last iteration, as "
         "a share of their start: a cosine from 1 at iteration 1 (the warm start at full rate) to this at --iterations "
         "(1: constant, the paper's silence). Evaluated iterations swing from 1.00 to 0.00 in a cell five iterations "
-        "apart; a falling rate is the field's cure for a late policy that will not settle. The schedule is over "
+        "apart; a falling rate is the field's cure for a late policy that will not settle (at 0.1, two seeds of "
+        "dwmp with --policy-trains-encoders: neither higher nor steadier, RESULTS.md). The schedule is over "
         "--iterations: a --resume with more iterations changes the rates still to come.",
         min=0.0,
         max=1.0,
