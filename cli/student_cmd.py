@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -10,6 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from cli.common import console, friendly, out
 from cli.options import Group, RolloutOptions, with_configs
 from cli.policies import teacher_config_of
+from dwmp_data.sim.rewards import RewardConfig
 from dwmp_models.config import FinetuneConfig, StudentConfig
 
 #: The student's training scenes and sensors; the teacher spec names the walking policy that labels its states.
@@ -25,12 +27,26 @@ STUDENT_ROLLOUT = Group(
 )
 
 
+#: The env's task reward (dwmp_data/sim/rewards.py): what --lambda-rl's advantages are computed from.
+STUDENT_REWARD = Group(
+    RewardConfig,
+    "Reward (the reward term's, --lambda-rl)",
+    rename={f"w_{k}": f"reward_{k}" for k in ("progress", "contact", "success", "alive")},
+)
+
+
 @friendly
-@with_configs(student=Group(StudentConfig, "Student"), cfg=Group(FinetuneConfig, "Algorithm 1"), rollout=STUDENT_ROLLOUT)
+@with_configs(
+    student=Group(StudentConfig, "Student"),
+    cfg=Group(FinetuneConfig, "Algorithm 1"),
+    rollout=STUDENT_ROLLOUT,
+    reward=STUDENT_REWARD,
+)
 def finetune_student_command(
     student: StudentConfig,
     cfg: FinetuneConfig,
     rollout: RolloutOptions,
+    reward: RewardConfig,
     teacher_dataset: Path = typer.Option(..., help="D_teacher: a LeRobot dataset of teacher episodes (`dwmp collect`)."),
     world_model: Path = typer.Option(
         None, help="`dwmp pretrain` run (or .pt) whose model gives the representation (all but --representation raw)."
@@ -93,7 +109,7 @@ def finetune_student_command(
                 rollout.families,
                 rollout.split,
                 rollout.difficulty,
-                rollout.env_config(),
+                replace(rollout.env_config(), reward=reward),
                 student_dataset=student_dataset,
                 resume=resume,
                 walking_policy=teacher.walking_policy,

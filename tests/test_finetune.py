@@ -230,6 +230,8 @@ def test_cli_finetune_eval_and_onnx_export(tiny_dataset, tiny_wm, tmp_path):
         1,
         "--hidden",
         32,
+        "--reward-contact",
+        5,
     ]
     r = CliRunner().invoke(
         app,
@@ -248,6 +250,8 @@ def test_cli_finetune_eval_and_onnx_export(tiny_dataset, tiny_wm, tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert (run / "best.pt").exists() and "best eval clean success" in r.output
+    # the reward options reach the env whose rewards the reward term's returns are made of
+    assert torch.load(run / "last.pt", weights_only=False)["settings"]["env"]["reward"]["w_contact"] == 5.0
     r = CliRunner().invoke(
         app, ["eval", "--policy", f"student:{run}", "--scenes", "ceil", "--episodes", "1", "--json", str(tmp_path / "e.json")]
     )

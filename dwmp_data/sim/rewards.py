@@ -13,13 +13,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from dwmp_data.settings import setting
+
 
 @dataclass(frozen=True)
 class RewardConfig:
-    w_progress: float = 10.0
-    w_contact: float = 1.0
-    w_success: float = 10.0
-    w_alive: float = 0.02
+    w_progress: float = setting(10.0, "Reward per metre gained toward the target.", min=0.0)
+    w_contact: float = setting(1.0, "Penalty per step in which the robot touches an obstacle.", min=0.0)
+    w_success: float = setting(10.0, "Reward on the step the target is reached.", min=0.0)
+    w_alive: float = setting(0.02, "Reward per step the robot is up.", min=0.0)
 
 
 def task_reward(cfg: RewardConfig, prev_dist: float, dist: float, contact: bool, success: bool) -> float:
