@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import typer
@@ -31,7 +31,7 @@ STUDENT_ROLLOUT = Group(
 STUDENT_REWARD = Group(
     RewardConfig,
     "Reward (the reward term's, --lambda-rl)",
-    rename={f"w_{k}": f"reward_{k}" for k in ("progress", "contact", "success", "alive")},
+    rename={f.name: "reward_" + f.name.removeprefix("w_") for f in fields(RewardConfig)},
 )
 
 
